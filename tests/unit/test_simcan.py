@@ -127,6 +127,31 @@ def test_filters_apply_per_receiving_node(node: Factory) -> None:
     assert [m.arbitration_id for m in drain(c)] == [0x105, 0x10F, 0x200]
 
 
+def test_ideal_delivery_follows_filter_and_membership_changes(node: Factory) -> None:
+    """The ideal medium caches who accepts an ID: a change of filters, a node that joins
+    and one that leaves must each change the next frame's receivers."""
+    a = node("a", ideal=True, receive_own_messages=True)
+    b = node("b", can_filters=[{"can_id": 0x100, "can_mask": 0x7FF, "extended": False}])
+    a.send(msg(0x100))
+    a.send(msg(0x200))
+    assert [m.arbitration_id for m in drain(b)] == [0x100]
+    b.set_filters([{"can_id": 0x200, "can_mask": 0x7FF, "extended": False}])
+    a.send(msg(0x100))
+    a.send(msg(0x200))
+    assert [m.arbitration_id for m in drain(b)] == [0x200]
+    c = node("c")
+    a.send(msg(0x100))
+    assert [m.arbitration_id for m in drain(c)] == [0x100]
+    assert drain(b) == []
+    c.shutdown()
+    b.set_filters(None)
+    a.send(msg(0x100))
+    assert [m.arbitration_id for m in drain(b)] == [0x100]
+    assert [(m.arbitration_id, m.is_rx) for m in drain(a)] == [  # its own echoes, in order
+        (0x100, False), (0x200, False), (0x100, False), (0x200, False), (0x100, False),
+        (0x100, False)]
+
+
 def test_received_messages_are_shared_read_only_copies_of_what_was_sent(
         node: Factory, channel: str) -> None:
     a, b, c = node("a", bitrate=RATE), node("b"), node("c")

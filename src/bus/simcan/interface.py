@@ -147,6 +147,12 @@ class SimCanBus(BusABC):
         Overridden because BusABC.recv re-enters with the wall time left, which would
         advance virtual time again after the virtual deadline passed.
         """
+        rx = self._ctrl.rx
+        if rx:  # deque.popleft is atomic: a frame already received needs no lock
+            try:
+                return rx.popleft()
+            except IndexError:  # another thread took it meanwhile
+                pass
         return self._medium._receive(self._ctrl, timeout)
 
     @property
@@ -167,6 +173,7 @@ class SimCanBus(BusABC):
         filter for every frame, which was the largest single cost of the embedded run
         (1.5 of 18.7 s profiled, docs/performance.md)."""
         self._ctrl.match = None if filters is None else compile_filters(filters)
+        self._medium.routes_changed()
 
     @property
     def state(self) -> BusState:
@@ -181,7 +188,7 @@ class SimCanBus(BusABC):
     def flush_tx_buffer(self) -> None:
         """Drop the frames waiting in this node's controller (not one already on the wire)."""
         medium = self._medium
-        with medium._cond:
+        with medium._lock:
             medium._abort_queue(self._ctrl, medium.now)
 
     def shutdown(self) -> None:
@@ -234,13 +241,13 @@ class SimCanBus(BusABC):
     @property
     def overwritten(self) -> Counter[int]:
         """Per ID: this node's frames overwritten in their buffer before they were sent."""
-        with self._medium._cond:
+        with self._medium._lock:
             return Counter(self._ctrl.overwritten)
 
     @property
     def rejected(self) -> Counter[int]:
         """Per ID: this node's frames refused because all its N buffers held one."""
-        with self._medium._cond:
+        with self._medium._lock:
             return Counter(self._ctrl.rejected)
 
     @property

@@ -173,9 +173,15 @@ class Medium:
         self._tau = 1.0 / bitrate if bitrate else 0.0
         self._tau_data = 1.0 / self.data_bitrate if self.data_bitrate else self._tau
         self.now = 0.0
-        self._cond = threading.Condition(threading.Lock())
+        #: `with self._lock` (C-level) guards the state; `_cond` is the same lock, for
+        #: wait/notify (Condition.__enter__ is Python-level: 138 k entries per 1 000 cycles
+        #: of case 1 cost about 5 % of a run).
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._waiters = 0
         self._ctrls: list[Controller] = []
+        #: ideal delivery: (ID, extended) -> the nodes whose filters accept it
+        self._routes: dict[tuple[int, bool], tuple[Controller, ...]] = {}
         self._future: list[tuple[float, int, Any]] = []  # (request time, seq, TxFrame/msg)
         self._cur: TxFrame | None = None
         self._free_at = 0.0  # the bus can start a frame from here on
@@ -248,19 +254,19 @@ class Medium:
     def _add_rule(self, rule: BitErrors) -> BitErrors:
         if self.ideal:
             raise ValueError("an ideal simcan bus has no bit time: errors need a bitrate")
-        with self._cond:
+        with self._lock:
             self._rules.append(rule)
         return rule
 
     def clear_bit_errors(self) -> None:
-        with self._cond:
+        with self._lock:
             self._rules.clear()
 
     # -- statistics -----------------------------------------------------------------------
     @property
     def stats(self) -> BusStats:
         """A snapshot of the per-ID counters (busy time in seconds)."""
-        with self._cond:
+        with self._lock:
             out = BusStats(busy_total=self._busy_total)
             for ident, (ok, err, aborted, bits, busy, over, rejected) in self._per_id.items():
                 if over:
@@ -364,7 +370,7 @@ class Medium:
 
     # -- nodes ----------------------------------------------------------------------------
     def _attach(self, ctrl: Controller) -> None:
-        with self._cond:
+        with self._lock:
             if self.closed:
                 raise CanOperationError(f"simcan channel {self.channel!r} is closed")
             if any(c.name == ctrl.name for c in self._ctrls):
@@ -372,11 +378,12 @@ class Medium:
                                  f"named {ctrl.name!r}")
             ctrl.ready_at = self.now
             self._ctrls.append(ctrl)
+            self._routes.clear()
 
     def _detach(self, ctrl: Controller) -> None:
         """A node leaves: its queued frames are dropped (a frame already on the wire
         finishes). The last node to leave closes the medium and frees the channel name."""
-        with _MEDIA_LOCK, self._cond:  # the registry lock first, as in `medium_for`
+        with _MEDIA_LOCK, self._lock:  # the registry lock first, as in `medium_for`
             if ctrl not in self._ctrls:
                 return
             self._abort_queue(ctrl, self.now)
@@ -385,6 +392,7 @@ class Medium:
                 ctrl.recovering = False
                 self._recovering.remove(ctrl)
             self._ctrls.remove(ctrl)
+            self._routes.clear()
             if not self._ctrls:
                 self.closed = True
                 if _MEDIA.get(self.channel) is self:
@@ -399,7 +407,7 @@ class Medium:
                 c.bus.shutdown()
             else:
                 self._detach(c)
-        with _MEDIA_LOCK, self._cond:
+        with _MEDIA_LOCK, self._lock:
             self.closed = True
             if _MEDIA.get(self.channel) is self:
                 del _MEDIA[self.channel]
@@ -407,7 +415,7 @@ class Medium:
     # -- sending --------------------------------------------------------------------------
     def _submit(self, ctrl: Controller, msg: can.Message, request: float | None) -> None:
         """A frame enters ``ctrl`` at ``request`` (None: max(now, ready_at))."""
-        with self._cond:
+        with self._lock:
             if not ctrl.online:
                 raise CanOperationError(f"simcan node {ctrl.name!r} is shut down")
             if ctrl.state is _BUS_OFF:
@@ -527,17 +535,23 @@ class Medium:
             del waiting[frame.key]  # on the wire now: a new request waits behind it
         return frame
 
+    def routes_changed(self) -> None:
+        """A node joined or left, or changed its filters: forget the cached routes."""
+        self._routes.clear()
+
     def _deliver_ideal(self, sender: Controller, msg: can.Message) -> None:
         share = self.share_received
-        for c in self._ctrls:
+        key = (msg.arbitration_id, msg.is_extended_id)
+        route = self._routes.get(key)
+        if route is None:  # filters depend on the ID alone: who accepts it, in node order
+            route = self._routes[key] = tuple(c for c in self._ctrls
+                                              if c.match is None or c.match(msg))
+        for c in route:
             if c is sender:
                 if c.own:
-                    echo = copy_message(msg, False, self.channel)
-                    if c.match is None or c.match(echo):
-                        c.rx.append(echo)
+                    c.rx.append(copy_message(msg, False, self.channel))
                 continue
-            if c.match is None or c.match(msg):
-                c.rx.append(msg if share else copy_message(msg, True, self.channel))
+            c.rx.append(msg if share else copy_message(msg, True, self.channel))
         ident = msg.arbitration_id
         row = self._per_id.get(ident)
         if row is None:
@@ -554,7 +568,7 @@ class Medium:
     def next_event_time(self) -> float | None:
         """When the next wire event (arbitration, delivery, error, end of a bus-off) is due,
         or None if nothing is pending."""
-        with self._cond:
+        with self._lock:
             return self._next()[0]
 
     def _next(self) -> tuple[float | None, int]:
@@ -599,7 +613,7 @@ class Medium:
 
     def advance_to(self, t: float) -> None:
         """Process every event up to and including ``t``, then set ``now = t``."""
-        with self._cond:
+        with self._lock:
             if t < self.now - SAME_INSTANT:
                 raise ValueError(f"virtual time only moves forward: now={self.now!r}, t={t!r}")
             t = max(t, self.now)
@@ -615,7 +629,7 @@ class Medium:
     def run(self, until: float | None = None) -> float:
         """Process events until none is left (or the next is after ``until``); ``now`` stays
         at the last event processed. Returns ``now``."""
-        with self._cond:
+        with self._lock:
             while True:
                 when, kind = self._next()
                 if when is None or (until is not None and when > until):
@@ -628,7 +642,7 @@ class Medium:
     def _receive(self, ctrl: Controller, timeout: float | None) -> can.Message | None:
         """A node's recv: see the module docstring for how it moves virtual time."""
         rx = ctrl.rx
-        with self._cond:
+        with self._lock:
             if rx:
                 return rx.popleft()
             if timeout is not None and timeout <= 0:
@@ -872,7 +886,7 @@ class Medium:
             self._recovering.append(ctrl)
 
     def _request_recovery(self, ctrl: Controller) -> None:
-        with self._cond:
+        with self._lock:
             if ctrl.state is not _BUS_OFF:
                 raise CanOperationError(f"simcan node {ctrl.name!r} is not bus-off "
                                         f"({ctrl.state.name})")
