@@ -25,6 +25,7 @@ E2E_P01Check state and E2E_SM for that ID. E2E is AUTOSAR Profile 1 (bus.e2e).
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Callable, Iterable, Mapping
@@ -73,7 +74,8 @@ class Decoded:
     ``e2e`` is the E2E_P01Check status of this frame; ``sm`` the receiver port's E2E_SM
     state after it (None if the port runs no SM). ``values`` is empty when the check
     failed (WRONGCRC): corrupt data is never handed on. ``lost`` is the number of frames
-    the counter skipped (OKSOMELOST, SYNC or WRONGSEQUENCE; 0 otherwise).
+    the counter skipped (OKSOMELOST, SYNC or WRONGSEQUENCE; 0 otherwise). ``values`` is
+    read-only: the receivers of one frame share it (copy it to change it).
     """
 
     name: str
@@ -359,12 +361,30 @@ def compile_message(message: Message) -> MessageCodec:
     muxes = [s for s in payload if s.is_multiplexer]
     if not muxes:
         encode, decode = _compile_page(message, [_plan(message, s) for s in payload], "")
-        return MessageCodec(message.name, message.frame_id, data_id, names, None, encode, decode)
+        return MessageCodec(message.name, message.frame_id, data_id, names, None, encode,
+                            _last_decoded(decode))
     if len(muxes) > 1 or any(s.multiplexer_signal not in (None, muxes[0].name) for s in payload):
         raise CodecError(f"{message.name}: only one level of multiplexing is supported")
     encode, decode = _compile_multiplexed(message, payload, muxes[0])
     return MessageCodec(message.name, message.frame_id, data_id, names, muxes[0].name,
-                        encode, decode)
+                        encode, _last_decoded(decode))
+
+
+def _last_decoded(decode: DecodeFn) -> DecodeFn:
+    """`decode` remembering its last payload: every receiver of a frame decodes the same
+    bytes one after the other (a state frame has n receivers), so all but the first get
+    the first one's dict. The values are shared: receivers treat them as read-only."""
+    last: list[tuple[int, dict[str, Any]] | None] = [None]
+
+    def decode_last(x: int) -> dict[str, Any]:
+        entry = last[0]  # one tuple, read and replaced atomically: thread-safe
+        if entry is not None and entry[0] == x:
+            return entry[1]
+        values = decode(x)
+        last[0] = (x, values)
+        return values
+
+    return decode_last
 
 
 def _compile_multiplexed(
@@ -493,9 +513,7 @@ class Codec:
     @classmethod
     def for_carriages(cls, n: int | None = None) -> Codec:
         """Codec of the generated train database for n carriages (default 6)."""
-        from bus.dbcgen import load_database  # local: keep codec importable without dbcgen
-
-        return cls(load_database(n))
+        return _train_codec(n).clone()
 
     def clone(self) -> Codec:
         """Same compiled messages and E2E configuration, fresh E2E state: one per node."""
@@ -600,3 +618,13 @@ class Codec:
     def frame_ids(self, names: Iterable[str]) -> list[int]:
         """Frame IDs of several message names (for kernel filters)."""
         return [self.frame_id(n) for n in names]
+
+
+@functools.lru_cache(maxsize=8)
+def _train_codec(n: int | None) -> Codec:
+    """The generated database of n carriages, compiled once per process: generating and
+    parsing the DBC takes about 1.5 s at n = 64, the compiled codec is stateless, and every
+    caller gets a clone with its own E2E state."""
+    from bus.dbcgen import load_database  # local: keep codec importable without dbcgen
+
+    return Codec(load_database(n))

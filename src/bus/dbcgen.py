@@ -15,6 +15,7 @@ from the DBC alone (Vector's interaction layer, canmatrix, cantools): ``BusType`
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -392,10 +393,12 @@ def secured_database(n: int, cycle_ms: int = 1, bitrate: int = DEFAULT_BITRATE) 
                     strict=True)
 
 
+@functools.lru_cache(maxsize=32)
 def generate_dbc(n: int, cycle_ms: int = 1, bitrate: int = DEFAULT_BITRATE, *,
                  secured: bool = False) -> str:
     """Deterministic DBC text for n carriages (2..64) with control period ``cycle_ms``;
-    `secured`: the authenticated CAN FD layouts (`secured_database`)."""
+    `secured`: the authenticated CAN FD layouts (`secured_database`). Made once per
+    arguments and process (cantools' writer takes about 1 s at n = 64)."""
     db = (secured_database(n, cycle_ms, bitrate) if secured
           else build_database(n, cycle_ms, bitrate))
     return db.as_dbc_string().replace("\r\n", "\n")

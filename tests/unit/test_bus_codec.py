@@ -332,6 +332,30 @@ def test_clone_has_independent_e2e_state(codec: Codec) -> None:
     assert clone.messages is codec.messages
 
 
+def test_train_codecs_share_compiled_messages_not_e2e_state() -> None:
+    a, b = Codec.for_carriages(4), Codec.for_carriages(4)
+    assert a.messages is b.messages  # generated and compiled once per process
+    a.encode("ECU_Status_1", {"NodeState": 1, "Carriage": 1, "ProtocolVersion": 1})
+    assert (a.sender("ECU_Status_1").counter, b.sender("ECU_Status_1").counter) == (1, 0)
+
+
+def test_receivers_of_the_same_bytes_get_the_same_values(codec: Codec) -> None:
+    """Decoding remembers the last payload per message (a frame's receivers decode the
+    same bytes in a row); new bytes decode anew."""
+    tx = codec.clone()
+    frames = [tx.encode("ECU_Command_1", {"Status": 0, "Cycle": c, "BrakeForce": f})
+              for c, f in ((1, 10.0), (2, -20.5))]
+    ports = [codec.new_port(layout.command_id(1)) for _ in range(3)]
+    for data in frames:
+        got = [p.decode(data) for p in ports]
+        assert all(d.values == got[0].values for d in got)
+    assert got[0].values["BrakeForce"] == -20.5 and got[0].values["Cycle"] == 2
+    message = codec.message("ECU_Command_1")
+    x = int.from_bytes(frames[0], "little")
+    assert message.decode_payload(x) == message.decode_payload(x)
+    assert message.decode_payload(x)["BrakeForce"] == 10.0
+
+
 def test_rejects_databases_it_cannot_protect() -> None:
     db = load_database(2)
     db.messages[0].dbc.attributes.pop("E2EDataID")
