@@ -214,9 +214,19 @@ class Network:
     def _deliver(self, msg: can.Message) -> None:
         """Decode a known, subscribed frame and call its subscribers."""
         frame_id = msg.arbitration_id
+        subscribers = self._subscribers[frame_id]
+        if len(subscribers) == 1 and subscribers[0][1] is not None:
+            callback, port, on_error = subscribers[0]  # the usual case: one node, its port
+            try:
+                decoded = port.decode(msg.data)  # type: ignore[union-attr]
+            except DecodeError as error:
+                self._undecodable(msg, error, on_error)
+                return
+            callback(decoded, msg)
+            return
         shared: Decoded | None = None
         shared_failed = False
-        for callback, port, on_error in self._subscribers[frame_id]:
+        for callback, port, on_error in subscribers:
             if port is None and shared_failed:
                 continue  # the network's own check failed: its subscribers do not get it
             try:
@@ -229,17 +239,22 @@ class Network:
                 else:
                     decoded = shared
             except DecodeError as error:
-                if self.strict:
-                    raise
-                if not self.decode_errors[frame_id]:
-                    LOG.warning("%s: dropping undecodable frame %#x: %s", self.name, frame_id,
-                                error)
-                self.decode_errors[frame_id] += 1
                 shared_failed = shared_failed or port is None
-                if on_error is not None:
-                    on_error(msg, error)
+                self._undecodable(msg, error, on_error)
                 continue
             callback(decoded, msg)
+
+    def _undecodable(self, msg: can.Message, error: DecodeError,
+                     on_error: ErrorCallback | None) -> None:
+        """Count (and log once per ID) a frame that does not decode; raise if strict."""
+        if self.strict:
+            raise error
+        frame_id = msg.arbitration_id
+        if not self.decode_errors[frame_id]:
+            LOG.warning("%s: dropping undecodable frame %#x: %s", self.name, frame_id, error)
+        self.decode_errors[frame_id] += 1
+        if on_error is not None:
+            on_error(msg, error)
 
     def close(self) -> None:
         """Shut the bus down (the capture belongs to the caller and stays open)."""

@@ -144,6 +144,8 @@ class EcuNode:
             network.subscribe(stream.frame_id, self._on_state, port=stream.port,
                               on_error=self._decode_error(stream))
         self._offsets = _nominal_offsets(controller, k, self._others)
+        #: neighbour j's plausibility check, made once (not a closure per frame)
+        self._plausible_state = {j: self._plausible_neighbour(j) for j in self._others}
         self._state_name = layout.state(k)
         self._command_name = layout.command(k)
         self._diag_name = layout.diag(k)
@@ -264,6 +266,11 @@ class EcuNode:
     def _plausible_own(self, d: Decoded, cycle: int | None) -> bool:
         return self._plausible(self._own, cycle, d.values)
 
+    def _plausible_neighbour(self, j: int) -> Callable[[Decoded, int | None], bool]:
+        def plausible(d: Decoded, cycle: int | None) -> bool:
+            return self._plausible(self._neighbours.get(j), cycle, d.values)
+        return plausible
+
     def _plausible(self, last: _Sample | None, cycle: int | None,
                    values: dict[str, Any]) -> bool:
         """Could a carriage get from `last` to these velocity and position in the cycles
@@ -314,10 +321,7 @@ class EcuNode:
         stream = self._states[j]
         self._heard.add(j)  # a frame came (usable or not): no NONEWDATA check for it
         near = self._own.cycle if self._own is not None else self._expected
-        def plausible(d: Decoded, cycle: int | None) -> bool:
-            return self._plausible(self._neighbours.get(j), cycle, d.values)
-
-        if not stream.check(decoded, msg, near=near, plausible=plausible):
+        if not stream.check(decoded, msg, near=near, plausible=self._plausible_state[j]):
             return
         v = decoded.values
         cycle = stream.cycle
@@ -340,6 +344,8 @@ class EcuNode:
         return [j for j in self._others if j not in self._fresh and j not in self.dropped]
 
     def _try_compute(self, force: bool = False) -> None:
+        if not force and len(self._fresh) + len(self.dropped) < len(self._others):
+            return  # some neighbour is neither in nor dropped (O(1): called per state frame)
         if not self.pending:
             return
         waiting = self._waiting_for()

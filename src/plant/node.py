@@ -64,6 +64,9 @@ Pump = Callable[[float], "bool | None"]
 #: change its figures; it catches what no law asks (the codec's ±1e9 N).
 IDEAL_PLAUSIBLE_DECEL_MPS2 = 1500.0
 
+#: DiagIndex value -> its signal (a dict of ints: no enum built per frame)
+_DIAG_SIGNAL = {int(index): signal for index, signal in layout.DIAG_SIGNALS.items()}
+
 
 def force_limits(params: TrainParams,
                  ideal_decel: float = IDEAL_PLAUSIBLE_DECEL_MPS2) -> list[tuple[float, float]]:
@@ -358,7 +361,7 @@ class PlantNode:
         values = decoded.values
         cycle = unwrap_cycle(values["Cycle"], COMMAND_CYCLE_BITS, self.cycle)
         index = values["DiagIndex"]
-        signal = layout.DIAG_SIGNALS[layout.DiagIndex(index)]
+        signal = _DIAG_SIGNAL[index]
         if cycle >= self.cycle - 1:
             self._diag_of_cycle[cycle] += 1
         if self.diag_sink is not None:
