@@ -12,7 +12,10 @@ BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 @pytest.mark.parametrize("script,args", [
     ("bench_reference.py", ["--end", "0.1", "--repeats", "1"]),
     ("bench_codec.py", ["--number", "200"]),
-    ("bench_embedded.py", ["--seconds", "0.05", "--carriages", "6", "8"]),
+    ("bench_embedded.py", ["--seconds", "0.05", "--carriages", "6", "8", "--repeats", "1",
+                           "--harness", "both"]),
+    ("bench_scaling.py", ["--carriages", "2", "4", "--cycles", "5", "10", "--repeats", "1",
+                          "--no-plot"]),
 ])
 def test_benchmark_runs(script, args):
     res = subprocess.run([sys.executable, str(BENCH / script), *args], capture_output=True,
