@@ -174,8 +174,8 @@ class Medium:
         self._tau_data = 1.0 / self.data_bitrate if self.data_bitrate else self._tau
         self.now = 0.0
         #: `with self._lock` (C-level) guards the state; `_cond` is the same lock, for
-        #: wait/notify (Condition.__enter__ is Python-level: 138 k entries per 1 000 cycles
-        #: of case 1 cost about 5 % of a run).
+        #: wait/notify (Condition.__enter__ is Python-level: 0.81 µs an entry against the
+        #: lock's 0.32, measured; a cycle of case 1 entered it 138 times).
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._waiters = 0
