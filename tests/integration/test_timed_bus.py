@@ -159,3 +159,23 @@ def test_fd_frames_need_a_data_bit_rate() -> None:
         TimedBusOptions.from_spec({"bitrate": 500_000, "frames": "fd"})
     with pytest.raises(ValueError, match="classic"):
         TimedBusOptions.from_spec({"bitrate": 500_000, "frames": "xl"})
+
+
+def test_a_ready_heartbeat_destroyed_at_start_up_is_sent_again() -> None:
+    """Bus errors on ECU3's first ECU_Status frames take it bus-off, so its READY never
+    reaches the plant; after the recovery the ECU repeats READY every ANNOUNCE_PERIOD_S
+    (as the process driver does) and the run starts instead of timing out."""
+    scenario = load_scenario("case1").with_end(0.01)
+    node = layout.ecu_node(3)
+
+    def burst(medium, buses) -> None:  # 32 errors: TEC 8 x 32 = 256, bus-off
+        medium.inject_bit_errors(32, node=node, arbitration_id=layout.status_id(3))
+
+    run = run_timed(scenario, None, options=TimedBusOptions(bitrate=1_000_000),
+                    diagnostics=False, setup=burst, startup_timeout=1.0)
+    assert run.error is None and run.cycles == scenario.steps
+    assert run.timed is not None
+    changes = run.timed.to_json()["nodes"][node]["transitions"]
+    assert [(c["from"], c["to"]) for c in changes][:2] == [("ACTIVE", "PASSIVE"),
+                                                          ("PASSIVE", "ERROR")]
+    assert changes[1]["time_s"] < layout.ANNOUNCE_PERIOD_S  # off before its next heartbeat
