@@ -46,7 +46,8 @@ def test_c_ecu_as_carriage_3_gives_the_python_run_bit_for_bit(lib) -> None:
     assert mixed.cycles == python.cycles == 2000
     for name, values in _trace(python).items():
         assert np.array_equal(values, _trace(mixed)[name], equal_nan=True), name
-    assert mixed.ecu_counters["ECU3"] == {"computed": 2000, "degraded": 0, "skipped": 0}
+    assert mixed.ecu_counters["ECU3"] == {"computed": 2000, "degraded": 0, "skipped": 0,
+                                          "neighbour_drops": 0}
 
 
 @pytest.mark.slow

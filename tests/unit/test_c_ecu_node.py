@@ -3,11 +3,13 @@
 A scripted plant sends the same frames to the C node (librailbrake_ecu.so) and to
 `ecu.node.EcuNode` (through a minimal network with its own codec), at the same simulated
 times; every frame either sends back (state, command, diagnostics, heartbeats) must be
-the same bytes. Then the faults of docs/interface.md, "Late and missing frames": a
-corrupted or repeated neighbour frame is dropped and counted, a missing one leads, in
-REALTIME, to a command computed with the held value and Status DEGRADED 0.5 T after the
-sensor frame, in LOCKSTEP to no command until it comes; a configuration that does not fit
-the plant's announcement is a FAULT; STOPPED, ABORTED and a silent plant end the node.
+the same bytes, also across the faults of docs/interface.md, "Late and missing frames" and
+"Safe reactions": a corrupted or repeated neighbour frame is dropped and counted, a
+missing one leads, in REALTIME 0.5 T after the sensor frame (and in LOCKSTEP when nothing
+more can come), to a command with Status DEGRADED computed with the neighbour
+extrapolated for up to 3 cycles and dropped beyond; in LOCKSTEP without that, to no
+command until it comes. A configuration that does not fit the plant's announcement is a
+FAULT; STOPPED, ABORTED and a silent plant end the node.
 """
 
 from __future__ import annotations
@@ -111,17 +113,49 @@ class Pair:
         if self.python and self.py.deadline is not None and self.now >= self.py.deadline:
             self.py.on_deadline()
 
+    def idle(self) -> None:
+        """Lockstep, nothing more can come (the embedded harness's `on_idle`)."""
+        self.c.idle()
+        self.c_out += self.c.pop_all()
+        if self.python:
+            self.py.on_idle()
+
     def assert_same_frames(self) -> None:
         assert self.python
-        assert self.c_out == self.net.out
+        assert len(self.c_out) == len(self.net.out)
+        for i, (ours, theirs) in enumerate(zip(self.c_out, self.net.out, strict=True)):
+            assert ours == theirs, f"frame {i}: C {ours} != Python {theirs}"
+
+    def assert_same_counters(self) -> None:
+        """The cycle counters and, per neighbour stream, the E2E verdicts of both nodes
+        (the C node counts a frame refused by the Cycle guard as `repeated` if its
+        counter repeats, else `stale`; the Python node as REPEATED or stale_cycle)."""
+        c, py = self.c, self.py
+        assert (c.cycles("computed"), c.cycles("degraded"), c.cycles("skipped"),
+                c.cycles("drops")) == (py.cycles_computed, py.cycles_degraded,
+                                       py.cycles_skipped, py.drops)
+        for j in range(1, N + 1):
+            if j == K:
+                continue
+            fid, counts = layout.state_id(j), self.py._states[j].counts
+            assert (c.count(fid, "wrong_crc"), c.count(fid, "no_new_data"),
+                    c.count(fid, "some_lost"), c.count(fid, "out_of_sequence"),
+                    c.count(fid, "sm_invalid"),
+                    c.count(fid, "repeated") + c.count(fid, "stale")) == (
+                counts["WRONGCRC"], counts["NONEWDATA"], counts["OKSOMELOST"] + counts["SYNC"],
+                counts["out_of_sequence"], counts["sm_invalid"],
+                counts["REPEATED"] + counts["stale_cycle"]), j
+            assert c.sm_state(fid) == self.py._states[j].sm_state.name, j
 
 
 class Plant:
     """The frames a plant and the other five ECUs put on the bus, through one codec."""
 
-    def __init__(self, codec: Codec, seed: int = 1) -> None:
+    def __init__(self, codec: Codec, seed: int = 1, *, moving: bool = False) -> None:
+        """`moving`: positions advance by v·T each cycle (else they only jitter)."""
         self.codec = codec.clone()
         self.rng = random.Random(seed)
+        self.moving = moving
         self.v = [25.0 + self.rng.uniform(-0.5, 0.5) for _ in range(N)]
         self.x = [-10.0 * (i + 1) for i in range(N)]
 
@@ -142,7 +176,7 @@ class Plant:
     def step(self) -> None:
         for i in range(N):
             self.v[i] += self.rng.gauss(0, 0.01)
-            self.x[i] += self.rng.gauss(0, 0.002)
+            self.x[i] += self.rng.gauss(0, 0.002) + (self.v[i] * DT if self.moving else 0.0)
 
     def kinematics(self, name: str, i: int, cycle: int, limited: int = 0) -> tuple[int, bytes]:
         return self.frame(name, {"Cycle": cycle % 128, "AdhesionLimited": limited,
@@ -207,7 +241,8 @@ def test_realtime_faults_are_answered_as_the_icd_says_and_as_the_python_node_doe
         lib, codec) -> None:
     pair, plant = Pair(lib, codec, Mode.REALTIME), Plant(codec, seed=2)
     _start(pair, plant, Mode.REALTIME)
-    corrupt_at, missing_at, repeat_at = 5, 9, 12
+    corrupt_at, missing_at, repeat_at, late_at = 5, 9, 12, 15
+    late = {}
     for cycle in range(20):
         if cycle == repeat_at:  # ECU_State_5 twice, the same bytes
             plant.step()
@@ -218,34 +253,109 @@ def test_realtime_faults_are_answered_as_the_icd_says_and_as_the_python_node_doe
                 if j == 5:
                     pair.feed(*frame)
         else:
-            _cycle(pair, plant, cycle, corrupt=(2,) if cycle == corrupt_at else (),
-                   skip=(4,) if cycle == missing_at else ())
+            late = _cycle(pair, plant, cycle, corrupt=(2,) if cycle == corrupt_at else (),
+                          skip=(4,) if cycle == missing_at else
+                          (6,) if cycle == late_at else ())
         pair.advance(0.4 * DT)  # before the deadline: nothing happens
         pair.advance(0.2 * DT)  # 0.6 T after the sensor frame: the deadline has passed
+        if cycle == late_at:
+            pair.feed(*late[6])  # after the computation (for it, missing): used, too late
         pair.advance(0.4 * DT)
-    # Every frame is the same up to the first fault; from there the commands differ: the
-    # Python node extrapolates a missing neighbour (x + v·T, docs/interface.md "Safe
-    # reactions"), this C node still holds its last state (the ICD before them).
-    def first_fault_free(frames):
-        commands = [i for i, (fid, _) in enumerate(frames) if fid == layout.command_id(K)]
-        return frames[:commands[corrupt_at]]
-    assert first_fault_free(pair.c_out) == first_fault_free(pair.net.out)
-    same = [(i, d) for i, d in pair.c_out if i in (layout.state_id(K), layout.status_id(K))]
-    assert same == [(i, d) for i, d in pair.net.out
-                    if i in (layout.state_id(K), layout.status_id(K))]
+    # Every frame of the run, bit for bit: both extrapolate the missing neighbour
+    # (x + v·T, docs/interface.md "Safe reactions")
+    pair.assert_same_frames()
+    pair.assert_same_counters()
     commands = _commands(pair.c_out, codec)
     assert len(commands) == 20
     degraded = [i for i, c in enumerate(commands) if c["Status"] == CommandStatus.DEGRADED]
-    assert degraded == [corrupt_at, missing_at]
+    assert degraded == [corrupt_at, missing_at, late_at]
     assert pair.c.count(layout.state_id(2), "wrong_crc") == 1
     assert pair.c.count(layout.state_id(5), "repeated") == 1
-    assert pair.c.count(layout.state_id(2), "no_new_data") == 1
+    # came but refused: not also missing ("What a receiver uses")
+    assert pair.c.count(layout.state_id(2), "no_new_data") == 0
     assert pair.c.count(layout.state_id(4), "no_new_data") == 1
-    assert pair.c.cycles("degraded") == 2 == pair.py.cycles_degraded
-    # the frame after the missing one: its counter skipped one, within the NONEWDATA window
+    # late: missing at the deadline (NONEWDATA), then in sequence again, used, no gap
+    assert pair.c.count(layout.state_id(6), "no_new_data") == 1
+    assert pair.c.count(layout.state_id(6), "some_lost") == 0
+    assert pair.c.cycles("degraded") == 3 and pair.c.cycles("drops") == 0
+    # the frame after the missing one: its counter skipped one, within the NONEWDATA
+    # window (for ECU_State_2, the WRONGCRC check's): OKSOMELOST
     assert pair.c.count(layout.state_id(4), "some_lost") == 1
     assert pair.c.count(layout.state_id(4), "lost") == 1
+    assert pair.c.count(layout.state_id(2), "some_lost") == 1
     assert pair.c.sm_state(layout.state_id(2)) == "VALID"
+
+
+def _missing_run(lib, codec, mode: Mode, gap: int, *, idle: bool = False,
+                 j: int = 4) -> Pair:
+    """24 cycles; neighbour j's state frames of cycles 8 .. 8 + gap - 1 lost. REALTIME:
+    the deadline passes every cycle; LOCKSTEP with `idle`: the harness says nothing more
+    can come once a cycle's frames are in (the embedded harness's `on_idle`)."""
+    pair, plant = Pair(lib, codec, mode), Plant(codec, seed=5, moving=True)
+    _start(pair, plant, mode)
+    for cycle in range(24):
+        _cycle(pair, plant, cycle, skip=(j,) if 8 <= cycle < 8 + gap else ())
+        if mode is Mode.REALTIME:
+            pair.advance(0.6 * DT)
+            pair.advance(0.4 * DT)
+        elif idle:
+            pair.idle()
+    pair.assert_same_frames()
+    pair.assert_same_counters()
+    return pair
+
+
+#: Commands DEGRADED for a neighbour missing `gap` cycles from cycle 8, and drops: up to 3
+#: cycles extrapolated; then dropped; a stream back after 5 NONEWDATA checks is E2E_SM
+#: INVALID and refused for 3 more frames (it needs 4 clean ones), so it stays dropped.
+MISSING = {1: ([8], 0), 3: ([8, 9, 10], 0), 5: (list(range(8, 16)), 1)}
+
+
+@pytest.mark.parametrize("gap", sorted(MISSING))
+@pytest.mark.parametrize("mode", ["realtime", "lockstep-idle"])
+def test_a_missing_neighbour_is_extrapolated_then_dropped_as_by_the_python_node(
+        lib, codec, mode: str, gap: int) -> None:
+    pair = _missing_run(lib, codec, Mode.REALTIME if mode == "realtime" else Mode.LOCKSTEP,
+                        gap, idle=mode == "lockstep-idle")
+    commands = _commands(pair.c_out, codec)
+    assert [c["Cycle"] for c in commands] == list(range(24))
+    want_degraded, want_drops = MISSING[gap]
+    assert [c["Cycle"] for c in commands if c["Status"] == CommandStatus.DEGRADED] == \
+        want_degraded
+    assert pair.c.cycles("drops") == want_drops == pair.py.drops
+    assert pair.c.count(layout.state_id(4), "no_new_data") == gap
+    assert pair.c.count(layout.state_id(4), "sm_invalid") == (3 if gap == 5 else 0)
+    assert pair.c.sm_state(layout.state_id(4)) == "VALID"
+
+
+@pytest.mark.parametrize("gap", sorted(MISSING))
+def test_lockstep_waits_for_a_missing_neighbour_as_the_python_node(lib, codec,
+                                                                  gap: int) -> None:
+    """Without idle (an OS-level bus before its timeout) both wait: a neighbour is only
+    dropped by a computation, so nothing is computed until its frames come back; the
+    cycles between are skipped, and the first frame back is WRONGSEQUENCE (no NONEWDATA
+    was checked), used: its counter advanced as much as its Cycle."""
+    pair = _missing_run(lib, codec, Mode.LOCKSTEP, gap)
+    commands = _commands(pair.c_out, codec)
+    assert [c["Cycle"] for c in commands] == [c for c in range(24) if not 8 <= c < 8 + gap]
+    assert all(c["Status"] == CommandStatus.OK for c in commands)
+    assert pair.c.cycles("skipped") == gap and pair.c.cycles("drops") == 0
+    assert pair.c.count(layout.state_id(4), "wrong_sequence") == 1
+
+
+def test_a_neighbour_never_heard_of_is_dropped_at_the_first_deadline(lib, codec) -> None:
+    pair, plant = Pair(lib, codec, Mode.REALTIME), Plant(codec, seed=6, moving=True)
+    _start(pair, plant, Mode.REALTIME)
+    for cycle in range(10):
+        _cycle(pair, plant, cycle, skip=(2,) if cycle < 6 else ())  # the coupled one ahead
+        pair.advance(0.6 * DT)
+        pair.advance(0.4 * DT)
+    pair.assert_same_frames()
+    pair.assert_same_counters()
+    commands = _commands(pair.c_out, codec)
+    assert [c["Status"] for c in commands] == [CommandStatus.DEGRADED] * 6 + \
+        [CommandStatus.OK] * 4
+    assert pair.c.cycles("drops") == 1  # dropped once, at cycle 0, back with its first frame
 
 
 def test_lockstep_waits_for_a_missing_neighbour_and_computes_when_it_comes(lib, codec) -> None:
@@ -264,9 +374,9 @@ def test_lockstep_waits_for_a_missing_neighbour_and_computes_when_it_comes(lib, 
 
 
 def test_old_state_frames_are_refused_by_the_cycle_guard(lib, codec) -> None:
-    """docs/interface.md: a frame whose Cycle is not newer is refused (the Python node has
-    no such guard, so this is the C node alone)."""
-    pair, plant = Pair(lib, codec, python=False), Plant(codec, seed=4)
+    """docs/interface.md, "What a receiver uses": a frame whose Cycle is not newer is
+    refused (2.), and so is a counter jump its Cycle does not explain (3.)."""
+    pair, plant = Pair(lib, codec), Plant(codec, seed=4)
     _start(pair, plant)
     _cycle(pair, plant, 0)
     old = plant.state(2, 0)  # a new counter, an old cycle
@@ -274,8 +384,16 @@ def test_old_state_frames_are_refused_by_the_cycle_guard(lib, codec) -> None:
     pair.feed(*old)
     assert pair.c.count(layout.state_id(2), "stale") == 1
     assert len(_commands(pair.c_out, codec)) == 1  # cycle 1 still waits for ECU2
+    # cycle 1, but its counter is 3 on from the newest frame used (cycle 0's): inserted
     pair.feed(*plant.state(2, 1))
-    assert len(_commands(pair.c_out, codec)) == 2
+    assert pair.c.count(layout.state_id(2), "out_of_sequence") == 1
+    assert len(_commands(pair.c_out, codec)) == 1
+    _cycle(pair, plant, 2)  # in step with the counter E2E took over: SYNC, used
+    assert pair.c.count(layout.state_id(2), "some_lost") == 1
+    assert [c["Cycle"] for c in _commands(pair.c_out, codec)] == [0, 2]
+    assert pair.c.cycles("skipped") == 1
+    pair.assert_same_frames()
+    pair.assert_same_counters()
 
 
 def test_a_plant_with_another_cycle_or_train_gets_a_fault(lib, codec) -> None:

@@ -104,6 +104,7 @@ unsigned long rb_api_node_cycles(const rb_node *node, int which)
     case 1: return node->cycles_degraded;
     case 2: return node->cycles_skipped;
     case 3: return node->frames_sent;
+    case 4: return node->drops;
     default: return 0;
     }
 }
@@ -124,6 +125,8 @@ unsigned long rb_api_node_count(const rb_node *node, uint32_t id, int which)
     case 6: return c->no_new_data;
     case 7: return c->stale;
     case 8: return c->decode_errors;
+    case 10: return c->out_of_sequence;
+    case 11: return c->sm_invalid;
     case 9: {
         for (int slot = 0; slot < RB_RX_SLOTS; slot++) {
             if (node->rx_id[slot] == id) {

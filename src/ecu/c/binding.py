@@ -25,11 +25,12 @@ from ecu.controller import ConsensusBrakeController, ControlOutput
 _c_double_p = ctypes.POINTER(ctypes.c_double)
 _c_ubyte_p = ctypes.POINTER(ctypes.c_ubyte)
 
-#: rb_api_node_count's `which` (the last is the ID's E2E_SM state, see SM_STATES).
+#: rb_api_node_count's `which` ("sm_state" is the ID's E2E_SM state, see SM_STATES).
 COUNTERS = ("received", "wrong_crc", "repeated", "wrong_sequence", "some_lost", "lost",
-            "no_new_data", "stale", "decode_errors", "sm_state")
-#: rb_api_node_cycles' `which`.
-CYCLES = ("computed", "degraded", "skipped", "sent")
+            "no_new_data", "stale", "decode_errors", "sm_state", "out_of_sequence",
+            "sm_invalid")
+#: rb_api_node_cycles' `which` ("drops": times a neighbour was dropped from the law).
+CYCLES = ("computed", "degraded", "skipped", "sent", "drops")
 #: rb_e2e_status by value (E2E_P01CheckStatusType)
 E2E_STATUS = ("OK", "NONEWDATA", "WRONGCRC", "SYNC", "INITIAL", "REPEATED", "OKSOMELOST",
               "WRONGSEQUENCE")
@@ -77,6 +78,10 @@ def load(build_dir: Path | None = None) -> ctypes.CDLL:
     lib.rb_node_receive.restype = None
     lib.rb_node_tick.argtypes = [ctypes.c_void_p, ctypes.c_double]
     lib.rb_node_tick.restype = ctypes.c_double
+    lib.rb_node_idle.argtypes = [ctypes.c_void_p]
+    lib.rb_node_idle.restype = None
+    lib.rb_node_pending.argtypes = [ctypes.c_void_p]
+    lib.rb_node_pending.restype = ctypes.c_bool
     lib.rb_node_pop.argtypes = [ctypes.c_void_p, ctypes.POINTER(_RbFrame)]
     lib.rb_node_pop.restype = ctypes.c_int
     lib.rb_api_law_create.argtypes = [ctypes.c_char_p, ctypes.c_int, *err]
@@ -206,6 +211,15 @@ class CNode:
     def tick(self, now: float) -> float:
         return float(self._lib.rb_node_tick(self._node, now))
 
+    def idle(self) -> None:
+        """Lockstep, nothing more can come: compute a waiting cycle with what is in."""
+        self._lib.rb_node_idle(self._node)
+
+    @property
+    def pending(self) -> bool:
+        """A cycle has started (own sensor frame in) and is not computed yet."""
+        return bool(self._lib.rb_node_pending(self._node))
+
     def pop_all(self) -> list[tuple[int, bytes]]:
         frames = []
         frame = _RbFrame()
@@ -299,12 +313,35 @@ class NetworkCNode:
     def cycles_skipped(self) -> int:
         return self.node.cycles("skipped")
 
+    @property
+    def drops(self) -> int:
+        """Times a neighbour was dropped from the law (`EcuNode.drops`)."""
+        return self.node.cycles("drops")
+
+    @property
+    def pending(self) -> bool:
+        """A cycle waits to be computed (`EcuNode.pending`: the harness then calls
+        `on_idle` in lockstep when nothing more can come)."""
+        return self.node.pending
+
+    def counters(self) -> dict[str, int]:
+        """The cycle counters the C node has of `EcuNode.counters` (it has no sensor
+        watchdog and no restart)."""
+        node = self.node
+        return {"computed": node.cycles("computed"), "degraded": node.cycles("degraded"),
+                "skipped": node.cycles("skipped"), "neighbour_drops": node.cycles("drops")}
+
     def _on_frame(self, decoded: Decoded, msg: can.Message) -> None:
         self.node.receive(msg.arbitration_id, bytes(msg.data), self.clock())
         self._after()
 
     def on_deadline(self) -> None:
         self.node.tick(self.clock())
+        self._after()
+
+    def on_idle(self) -> None:
+        """Lockstep, nothing more can come: compute with what is in (`EcuNode.on_idle`)."""
+        self.node.idle()
         self._after()
 
     def _after(self) -> None:

@@ -174,8 +174,9 @@ static void write_stats(const char *path, const rb_node *node)
     fprintf(f, ",\n  \"node_state\": %d,\n  \"dbc_sha256\": \"%s\",\n", node->node_state,
             RB_DBC_SHA256);
     fprintf(f, "  \"cycles_computed\": %lu,\n  \"cycles_degraded\": %lu,\n"
-            "  \"cycles_skipped\": %lu,\n  \"frames_sent\": %lu,\n  \"unknown_frames\": %lu,\n",
-            node->cycles_computed, node->cycles_degraded, node->cycles_skipped,
+            "  \"cycles_skipped\": %lu,\n  \"neighbour_drops\": %lu,\n"
+            "  \"frames_sent\": %lu,\n  \"unknown_frames\": %lu,\n",
+            node->cycles_computed, node->cycles_degraded, node->cycles_skipped, node->drops,
             node->frames_sent, node->unknown_frames);
     write_counters(f, node, "received", offsetof(rb_rx_counters, received));
     write_counters(f, node, "wrong_crc", offsetof(rb_rx_counters, wrong_crc));
@@ -186,6 +187,8 @@ static void write_stats(const char *path, const rb_node *node)
     write_counters(f, node, "no_new_data", offsetof(rb_rx_counters, no_new_data));
     write_counters(f, node, "stale", offsetof(rb_rx_counters, stale));
     write_counters(f, node, "decode_errors", offsetof(rb_rx_counters, decode_errors));
+    write_counters(f, node, "out_of_sequence", offsetof(rb_rx_counters, out_of_sequence));
+    write_counters(f, node, "sm_invalid", offsetof(rb_rx_counters, sm_invalid));
     fprintf(f, "  \"e2e_sm\": {");
     bool first = true;
     for (int slot = 0; slot < RB_RX_SLOTS; slot++) {
@@ -382,11 +385,12 @@ int main(int argc, char **argv)
     }
     if (!quiet || code != 0) {
         fprintf(stderr,
-                "railbrake-ecu %d: %s; %lu cycles (%lu degraded, %lu skipped); "
+                "railbrake-ecu %d: %s; %lu cycles (%lu degraded, %lu skipped, "
+                "%lu neighbour drops); "
                 "dropped: %lu wrong CRC, %lu repeated, %lu stale, %lu undecodable; "
                 "%lu lost\n",
                 node.k, node.reason[0] ? node.reason : "stopped", node.cycles_computed,
-                node.cycles_degraded, node.cycles_skipped,
+                node.cycles_degraded, node.cycles_skipped, node.drops,
                 total(&node, offsetof(rb_rx_counters, wrong_crc)),
                 total(&node, offsetof(rb_rx_counters, repeated)),
                 total(&node, offsetof(rb_rx_counters, stale)),

@@ -32,6 +32,7 @@ RB_FOR_EACH_STATUS(SAME_CHOICES)
 #define COMMAND_CYCLE_BITS 8
 #define NEVER HUGE_VAL /* a deadline that never comes */
 #define NEIGHBOUR_TIMEOUT_PERIODS 0.5 /* docs/interface.md: after 0.5 T, DEGRADED */
+#define E2E_COUNTER_MODULO ((long)RB_E2E_COUNTER_MAX + 1L) /* the counter runs 0..14 */
 
 /* Sensor and state frames share one layout: the raw fields. */
 typedef struct kinematics {
@@ -492,13 +493,64 @@ static void on_run_info(rb_node *node, const uint8_t data[8], double now)
 
 /* -- the cycle ---------------------------------------------------------------------- */
 
-static void compute(rb_node *node, bool degraded)
+/* The nominal x_i - x_j of a dropped neighbour j (0-based) fed as one in agreement: the
+ * law's theta_ij for a coupled neighbour, 0 for the others (ecu.node._nominal_offsets
+ * for the paper's law, which has no gaps of its own). */
+static double nominal_offset(const rb_node *node, int j)
+{
+    for (int d = 0; d < node->law.displacement_count; d++) {
+        if (node->law.displacement_j[d] == j) {
+            return node->law.displacement_offset[d];
+        }
+    }
+    return 0.0;
+}
+
+/* The neighbours' velocities and positions for the law (ecu.node.EcuNode._inputs), in
+ * the same operations: this cycle's where it is in; else (the cycle is DEGRADED) one
+ * NONEWDATA check if no frame of the stream came since the last computation, and the
+ * newest usable state extrapolated, x + v·age·T, for up to RB_EXTRAPOLATE_CYCLES cycles
+ * of age, or the neighbour dropped (in agreement: v_j = v_i, x_j = x_i - theta_ij).
+ * Returns whether the cycle is DEGRADED. */
+static bool inputs(rb_node *node, double *vs, double *xs)
+{
+    bool degraded = false;
+    const rb_sample *own = &node->own;
+    for (int j = 0; j < node->n; j++) {
+        if (j == node->k - 1) {
+            continue;
+        }
+        const rb_sample *s = &node->neighbours[j];
+        if (node->fresh[j] && s->present) {
+            vs[j] = s->v;
+            xs[j] = s->x;
+            continue;
+        }
+        degraded = true;
+        if (!node->heard[j]) { /* the frame was due and did not come: E2E check without it */
+            rb_e2e_no_new_data(&node->rx[RB_RX_STATE + j]);
+            node->counters[RB_RX_STATE + j].no_new_data++;
+        }
+        long age = s->present ? own->cycle - s->cycle : 0;
+        if (!s->present || age > RB_EXTRAPOLATE_CYCLES || age < -RB_EXTRAPOLATE_CYCLES) {
+            if (!node->dropped[j]) {
+                node->dropped[j] = true;
+                node->drops++;
+            }
+            vs[j] = own->v;
+            xs[j] = own->x - nominal_offset(node, j); /* in agreement */
+        } else {
+            vs[j] = s->v;
+            xs[j] = s->x + s->v * (double)age * node->dt; /* ((v * age) * T) + x, as Python */
+        }
+    }
+    return degraded;
+}
+
+static void compute(rb_node *node)
 {
     double vs[RB_CARRIAGES], xs[RB_CARRIAGES];
-    for (int j = 0; j < node->n; j++) {
-        vs[j] = node->neighbours[j].v;
-        xs[j] = node->neighbours[j].x;
-    }
+    bool degraded = inputs(node, vs, xs);
     vs[node->k - 1] = node->own.v;
     xs[node->k - 1] = node->own.x;
     double t = (double)node->own.cycle * node->dt;
@@ -506,6 +558,7 @@ static void compute(rb_node *node, bool degraded)
                                     node->own_limited);
     node->last_output = out;
     node->last_cycle = node->own.cycle;
+    memset(node->heard, 0, sizeof(node->heard));
     node->deadline = NEVER;
     node->cycles_computed++;
     if (degraded) {
@@ -534,37 +587,29 @@ static void compute(rb_node *node, bool degraded)
     }
 }
 
+static bool pending(const rb_node *node)
+{
+    return node->own.present && node->own.cycle > node->last_cycle && !node->finished;
+}
+
+/* Compute once no neighbour is waited for: every one is in for this cycle or dropped.
+ * With `force` (the REALTIME deadline, LOCKSTEP idle) with what is in, even a neighbour
+ * never heard of (it is then dropped). */
 static void try_compute(rb_node *node, bool force)
 {
-    if (!node->own.present || node->own.cycle <= node->last_cycle) {
+    if (!pending(node)) {
         return;
     }
-    bool missing = false, never_heard = false;
+    bool waiting = false;
     for (int j = 0; j < node->n; j++) {
-        if (j == node->k - 1) {
-            continue;
-        }
-        const rb_sample *s = &node->neighbours[j];
-        if (!s->present || s->cycle != node->own.cycle) {
-            missing = true;
-            never_heard = never_heard || !s->present;
+        if (j != node->k - 1 && !node->fresh[j] && !node->dropped[j]) {
+            waiting = true;
         }
     }
-    if (missing && !force) {
+    if (waiting && !force) {
         return;
     }
-    if (never_heard) {
-        return; /* nothing to hold for a neighbour never heard of */
-    }
-    if (missing) { /* E2E_P01Check without data for every state frame that did not come */
-        for (int j = 0; j < node->n; j++) {
-            if (j != node->k - 1 && node->neighbours[j].cycle != node->own.cycle) {
-                rb_e2e_no_new_data(&node->rx[RB_RX_STATE + j]);
-                node->counters[RB_RX_STATE + j].no_new_data++;
-            }
-        }
-    }
-    compute(node, missing);
+    compute(node);
 }
 
 static void on_sensor(rb_node *node, const kinematics *kin, long cycle, double now)
@@ -579,6 +624,9 @@ static void on_sensor(rb_node *node, const kinematics *kin, long cycle, double n
     node->own.x = kin->x;
     node->own_limited = kin->adhesion_limited != 0;
     node->own_at = now;
+    for (int j = 0; j < node->n; j++) { /* a neighbour's state may come before ours */
+        node->fresh[j] = node->neighbours[j].present && node->neighbours[j].cycle == cycle;
+    }
     uint8_t data[8];
     if (pack_state(node->k, data, kin) == 0) { /* the raw fields, unchanged */
         send(node, node->id_state, &node->tx_state, data);
@@ -588,6 +636,7 @@ static void on_sensor(rb_node *node, const kinematics *kin, long cycle, double n
     try_compute(node, false);
 }
 
+/* A usable state frame of carriage j (1-based). */
 static void on_state(rb_node *node, int j, const kinematics *kin, long cycle)
 {
     rb_sample *s = &node->neighbours[j - 1];
@@ -595,6 +644,10 @@ static void on_state(rb_node *node, int j, const kinematics *kin, long cycle)
     s->cycle = cycle;
     s->v = kin->v;
     s->x = kin->x;
+    if (node->own.present && cycle == node->own.cycle) {
+        node->fresh[j - 1] = true;
+    }
+    node->dropped[j - 1] = false;
     try_compute(node, false);
 }
 
@@ -652,6 +705,29 @@ int rb_node_init(rb_node *node, const rb_params *params, double now, char *error
     return 0;
 }
 
+/* How far the E2E counter advanced since the newest frame of `slot` used, modulo 15
+ * (bus.stream.RxStream._counter_step): measured from the last used frame, the real
+ * sender's next frame is in step after an inserted one. */
+static long counter_step(const rb_node *node, int slot)
+{
+    const rb_e2e_receiver *rx = &node->rx[slot];
+    if (!node->has_used_counter[slot]) {
+        return ((long)rx->lost + 1) % E2E_COUNTER_MODULO;
+    }
+    long step = (long)rx->last_valid_counter - (long)node->used_counter[slot];
+    return ((step % E2E_COUNTER_MODULO) + E2E_COUNTER_MODULO) % E2E_COUNTER_MODULO;
+}
+
+/* The counter jumps E2E_P01Check found in a frame whose values are used. */
+static void count_jump(rb_rx_counters *count, rb_e2e_status status)
+{
+    if (status == RB_E2E_WRONGSEQUENCE) {
+        count->wrong_sequence++;
+    } else if (status == RB_E2E_OKSOMELOST || status == RB_E2E_SYNC) {
+        count->some_lost++;
+    }
+}
+
 static int slot_of(const rb_node *node, uint32_t id)
 {
     for (int slot = 0; slot < RB_RX_SLOTS; slot++) {
@@ -681,28 +757,20 @@ void rb_node_receive(rb_node *node, uint32_t id, const uint8_t *data, uint8_t le
     }
     rb_e2e_status status = rb_e2e_check(&node->rx[slot], data);
     count->lost += node->rx[slot].lost;
-    switch (status) {
-    case RB_E2E_WRONGCRC:
+    bool state = slot >= RB_RX_STATE;
+    if (status == RB_E2E_WRONGCRC) { /* (also counter 15) */
         count->wrong_crc++;
+        if (state && node->node_state == NODE_RUNNING) {
+            node->heard[slot - RB_RX_STATE] = true; /* it came, refused: not missing */
+        }
         return;
-    case RB_E2E_WRONGSEQUENCE:
-        count->wrong_sequence++;
-        break;
-    case RB_E2E_OKSOMELOST:
-    case RB_E2E_SYNC:
-        count->some_lost++;
-        break;
-    case RB_E2E_REPEATED: /* stale, unless its Cycle is newer (15k - 1 frames lost) */
-    case RB_E2E_OK:
-    case RB_E2E_INITIAL:
-    case RB_E2E_NONEWDATA:
-        break;
     }
     if (slot == RB_RX_CONTROL || slot == RB_RX_RUN_INFO) {
         if (status == RB_E2E_REPEATED) {
             count->repeated++;
             return;
         }
+        count_jump(count, status);
         if (slot == RB_RX_CONTROL) {
             on_control(node, data, now);
         } else {
@@ -720,6 +788,9 @@ void rb_node_receive(rb_node *node, uint32_t id, const uint8_t *data, uint8_t le
     if (node->node_state != NODE_RUNNING) {
         return;
     }
+    if (state) {
+        node->heard[j - 1] = true; /* decoded: came, whatever the guard says */
+    }
     /* The Cycle guard of docs/interface.md: only data newer than what the ECU has. */
     const rb_sample *have = slot == RB_RX_SENSOR ? &node->own : &node->neighbours[j - 1];
     long near = slot == RB_RX_SENSOR ? node->expected
@@ -733,6 +804,26 @@ void rb_node_receive(rb_node *node, uint32_t id, const uint8_t *data, uint8_t le
         }
         return;
     }
+    /* A counter jump is used only if the Cycle accounts for it (docs/interface.md, "What
+     * a receiver uses", 3; bus.stream.RxStream): a REPEATED counter 15k cycles on, a
+     * WRONGSEQUENCE one that advanced since the newest frame used as much as the Cycle. */
+    long age = have->present ? cycle - have->cycle : 0;
+    if (status == RB_E2E_REPEATED && (!have->present || age % E2E_COUNTER_MODULO != 0)) {
+        count->repeated++;
+        return;
+    }
+    if (status == RB_E2E_WRONGSEQUENCE && have->present &&
+        age % E2E_COUNTER_MODULO != counter_step(node, slot)) {
+        count->out_of_sequence++;
+        return;
+    }
+    if (node->rx[slot].sm.state == RB_E2E_SM_INVALID) { /* ... 4: the stream is not trusted */
+        count->sm_invalid++;
+        return;
+    }
+    node->used_counter[slot] = node->rx[slot].last_valid_counter;
+    node->has_used_counter[slot] = true;
+    count_jump(count, status); /* of frames used, as bus.stream.RxStream counts them */
     if (slot == RB_RX_SENSOR) {
         on_sensor(node, &kin, cycle, now);
     } else {
@@ -773,6 +864,16 @@ double rb_node_tick(rb_node *node, double now)
         wake = node->deadline;
     }
     return wake;
+}
+
+void rb_node_idle(rb_node *node)
+{
+    try_compute(node, true);
+}
+
+bool rb_node_pending(const rb_node *node)
+{
+    return pending(node);
 }
 
 int rb_node_pop(rb_node *node, rb_frame *frame)

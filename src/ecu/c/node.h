@@ -3,9 +3,14 @@
  * This is the behaviour docs/interface.md asks of an ECU ("Timing, start-up and faults"):
  * silent until the plant's STARTING, READY heartbeats every RB_STATUS_CYCLE_MS until
  * RUNNING, then per cycle: its own sensor frame in, its state frame out at once, the
- * control law once every other carriage's state frame of the same cycle is in (or, in
- * REALTIME, with the last held value after 0.5 T: Status DEGRADED), then the command
- * and the four diagnostics pages. STOPPED ends it (exit 0), ABORTED too (exit 3), a
+ * control law once every other carriage's state frame of the same cycle is in or the
+ * carriage is dropped (or, in REALTIME after 0.5 T, and in LOCKSTEP when the driver says
+ * nothing more can come, with what is in: Status DEGRADED), then the command and the
+ * four diagnostics pages. A neighbour whose state of the cycle is not in is extrapolated
+ * from its newest usable state, x + v·age·T, for up to RB_EXTRAPOLATE_CYCLES cycles, then
+ * dropped from the law (fed as a neighbour in agreement, v_j = v_i, x_j = x_i - theta_ij)
+ * until a usable frame of it comes: docs/interface.md, "Safe reactions", exactly as
+ * ecu.node.EcuNode. STOPPED ends it (exit 0), ABORTED too (exit 3), a
  * configuration that does not fit the plant's announcement is a FAULT (exit 1).
  *
  * No I/O and no clock: a driver (main.c, or a test through the shared library) hands it
@@ -25,6 +30,9 @@
 #include "train_layout.h"
 
 #define RB_OUTBOX 32
+/* Cycles a neighbour's newest usable state may be extrapolated before it is dropped
+ * (ecu.node.EcuNode.EXTRAPOLATE_CYCLES). */
+#define RB_EXTRAPOLATE_CYCLES 3
 
 /* Receive slots: one E2E receiver and one set of counters per frame ID the ECU reads. */
 enum {
@@ -45,12 +53,14 @@ typedef struct rb_rx_counters {
     unsigned long received;       /* frames of this ID handed to the node */
     unsigned long wrong_crc;      /* WRONGCRC (also counter 15): dropped */
     unsigned long repeated;       /* REPEATED with no newer Cycle: dropped (stale) */
-    unsigned long wrong_sequence; /* WRONGSEQUENCE: values used (newer Cycle) */
-    unsigned long some_lost;      /* OKSOMELOST and SYNC: values used */
+    unsigned long wrong_sequence; /* WRONGSEQUENCE, values used (the Cycle explains it) */
+    unsigned long some_lost;      /* OKSOMELOST and SYNC, values used */
     unsigned long lost;           /* frames the counter skipped, summed */
     unsigned long no_new_data;    /* NONEWDATA checks: due in a cycle computed without it */
     unsigned long stale;          /* good E2E, but its Cycle is not newer: dropped */
     unsigned long decode_errors;  /* good E2E, but wrong DLC, out of range, unknown page */
+    unsigned long out_of_sequence; /* cyclic: a counter jump the Cycle does not explain */
+    unsigned long sm_invalid;     /* cyclic: good frame, but the ID's E2E_SM is INVALID */
 } rb_rx_counters;
 
 /* A value of PLANT_RunInfo the law of this carriage needs. */
@@ -98,6 +108,8 @@ typedef struct rb_node {
     uint32_t rx_id[RB_RX_SLOTS];
     rb_e2e_receiver rx[RB_RX_SLOTS];
     rb_rx_counters counters[RB_RX_SLOTS];
+    uint8_t used_counter[RB_RX_SLOTS]; /* E2E counter of the newest frame used */
+    bool has_used_counter[RB_RX_SLOTS];
     unsigned long unknown_frames;
 
     rb_sample own;
@@ -106,6 +118,10 @@ typedef struct rb_node {
     uint8_t own_raw_cycle, own_raw_limited;
     int32_t own_raw_velocity, own_raw_position;
     rb_sample neighbours[RB_CARRIAGES]; /* 0-based carriage index */
+    bool fresh[RB_CARRIAGES];   /* its usable state of the own cycle is in */
+    bool heard[RB_CARRIAGES];   /* a frame of its stream came (usable or not) since the
+                                   last computation: no NONEWDATA check for it */
+    bool dropped[RB_CARRIAGES]; /* dropped from the law now (a usable frame clears it) */
     long last_cycle; /* highest cycle computed (-1: none) */
     long expected;   /* cycle expected next, to unwrap the 7-bit field */
     double deadline; /* REALTIME: when to compute without late neighbours (INFINITY: none) */
@@ -114,6 +130,7 @@ typedef struct rb_node {
     double next_announce;
 
     unsigned long cycles_computed, cycles_degraded, cycles_skipped, frames_sent;
+    unsigned long drops; /* times a neighbour was dropped from the law */
     rb_law_output last_output;
 
     rb_frame out[RB_OUTBOX];
@@ -130,6 +147,14 @@ void rb_node_receive(rb_node *node, uint32_t id, const uint8_t *data, uint8_t le
 
 /* Heartbeat, neighbour deadline and silence checks; returns when to call it next. */
 double rb_node_tick(rb_node *node, double now);
+
+/* The driver's call in LOCKSTEP when no frame can arrive any more (one thread runs every
+ * node, nothing moves): a cycle that waits for a neighbour is computed with what is in
+ * (ecu.node.EcuNode.on_idle). Nothing happens if no cycle is pending. */
+void rb_node_idle(rb_node *node);
+
+/* A cycle has started (own sensor frame in) and is not computed yet. */
+bool rb_node_pending(const rb_node *node);
 
 /* The next frame to send: 1 and fills `frame`, or 0 when there is none. */
 int rb_node_pop(rb_node *node, rb_frame *frame);
