@@ -17,6 +17,7 @@ from ecu.node import EcuNode
 from hil.harness.embedded import run_embedded
 from hil.results.rundir import metrics_for
 from hil.scenario import load_scenario
+from hil.scenario.loader import fault_from_option
 
 SIGNALS = ("v", "x", "u", "u1", "u2", "u3", "phi_hat", "applied", "limited", "dl")
 
@@ -26,14 +27,14 @@ def lib(tmp_path_factory: pytest.TempPathFactory):
     return binding.load(c_ecu.build(tmp_path_factory.getbasetemp() / "c-ecu-build"))
 
 
-def _run(lib, scenario, c_carriages: set[int], config: str | None = None):
+def _run(lib, scenario, c_carriages: set[int], config: str | None = None, faults=None):
     def factory(k, n, dt, controller, network, **kwargs):
         if k in c_carriages:
             return binding.NetworkCNode(lib, k, n, dt, controller, network, config=config,
                                         **kwargs)
         return EcuNode(k, n, dt, controller, network, **kwargs)
 
-    return run_embedded(scenario, None, ecu_factory=factory)
+    return run_embedded(scenario, None, ecu_factory=factory, faults=faults)
 
 
 def _trace(run) -> dict[str, np.ndarray]:
@@ -48,6 +49,37 @@ def test_c_ecu_as_carriage_3_gives_the_python_run_bit_for_bit(lib) -> None:
         assert np.array_equal(values, _trace(mixed)[name], equal_nan=True), name
     assert mixed.ecu_counters["ECU3"] == {"computed": 2000, "degraded": 0, "skipped": 0,
                                           "neighbour_drops": 0}
+
+
+#: Neighbour faults for case 1 to 0.5 s: ECU_State_4 lost for 5 cycles (3 extrapolated, 2
+#: dropped, then 3 more refused while its E2E_SM is INVALID), ECU_State_2 for 3
+#: (extrapolated), one corrupted, ECU_State_4 repeated, one ECU_State_6 lost.
+NEIGHBOUR_FAULTS = ("drop:ECU_State_4,start=0.1,duration=0.0045",
+                    "drop:ECU_State_2,start=0.2,duration=0.0025",
+                    "corrupt:ECU_State_2,start=0.3,duration=0.0005",
+                    "repeat:ECU_State_4,start=0.35,duration=0.002",
+                    "drop:ECU_State_6,start=0.4,duration=0.0005")
+
+
+@pytest.mark.parametrize("c_carriages", [{3}, set(range(1, 7))], ids=["ECU3", "all"])
+def test_c_ecus_answer_neighbour_faults_as_the_python_run(lib, c_carriages) -> None:
+    """Lockstep, faults injected on the bus (the C node's frames go through the same
+    injector): every ECU waits, then (nothing more can come: `on_idle`) computes with the
+    neighbour extrapolated or dropped. C and Python give the same trace, bit for bit."""
+    scenario = load_scenario("case1").with_end(0.5)
+    faults = [fault_from_option(text, scenario, i)
+              for i, text in enumerate(NEIGHBOUR_FAULTS)]
+    python, c_run = (_run(lib, scenario, set(), faults=faults),
+                     _run(lib, scenario, c_carriages, faults=faults))
+    assert c_run.cycles == python.cycles == 500 and c_run.error is python.error is None
+    for name, values in _trace(python).items():
+        assert np.array_equal(values, _trace(c_run)[name], equal_nan=True), name
+    keys = ("computed", "degraded", "skipped", "neighbour_drops")
+    want = {e: {key: c[key] for key in keys} for e, c in python.ecu_counters.items()}
+    assert {e: {key: c[key] for key in keys} for e, c in c_run.ecu_counters.items()} == want
+    assert want["ECU3"] == {"computed": 500, "degraded": 13, "skipped": 0,
+                            "neighbour_drops": 1}
+    assert c_run.faults.neighbour_drops == python.faults.neighbour_drops
 
 
 @pytest.mark.slow

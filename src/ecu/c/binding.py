@@ -345,13 +345,14 @@ class NetworkCNode:
         self._after()
 
     def _after(self) -> None:
+        """Send what the C node put out, as `Network.send` does a Python node's frames:
+        through a fault injector's `tx_filter` if there is one, then `transmit`."""
         network = self.network
+        tx_filter = network.tx_filter
         for frame_id, data in self.node.pop_all():
-            frame = Frame.make(frame_id, data, time.time())
-            network.bus.send(frame)
-            network.sent += 1
-            if network.local_echo:
-                network.dispatch(frame)
+            frame = Frame.make(frame_id, data, network.clock())
+            for out in tx_filter(frame) if tx_filter is not None else (frame,):
+                network.transmit(out)
         deadline = self.node.deadline
         self.deadline = None if math.isinf(deadline) else deadline
         if self.node.finished and self.node.exit_code == 1:
