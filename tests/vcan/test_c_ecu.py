@@ -303,8 +303,9 @@ from bus.codec import Codec
 from hil.scenario import load_scenario
 
 program, config, out = sys.argv[1:4]
-K, PERIOD_US, CYCLES = 3, 20000, 30
+K, PERIOD_US, CYCLES = 3, 20000, 45
 CORRUPT, LOST, REPEAT = 10, 20, 25       # ECU_State_2 corrupted, _4 lost, _5 sent twice
+LOST5 = range(30, 35)                    # ECU_State_6 lost for 5 cycles
 bus = can.Bus(interface="socketcan", channel="vcan0",
               can_filters=[{"can_id": i, "can_mask": 0x7FF}
                            for i in (layout.state_id(K), layout.command_id(K),
@@ -313,10 +314,13 @@ codec = Codec.for_carriages(6)
 ecu = subprocess.Popen([program, str(K), "--bus", "vcan0", "--config", config,
                         "--stats", out + "/ecu3.json"], stderr=open(out + "/ecu.err", "w"))
 received = []
+sent = []  # the cycles' frames as they went on the bus, for the host's Python replay
 
 def send(name, values):
+    data = codec.encode(name, values)
     bus.send(can.Message(arbitration_id=codec.frame_id(name), is_extended_id=False,
-                         data=codec.encode(name, values)))
+                         data=data))
+    return data
 
 def control(state, cycle=0):
     send(layout.CONTROL, {"RunState": state, "Carriages": 6, "CyclePeriod": PERIOD_US,
@@ -356,33 +360,97 @@ for cycle in range(CYCLES):
         values = {"Cycle": cycle % 128, "AdhesionLimited": 0,
                   "Velocity": round(v[j - 1], 4), "Position": round(x[j - 1], 4)}
         data = bytearray(codec.encode(layout.state(j), values))
-        if j == 4 and cycle == LOST:
-            continue                                   # sent by ECU4, lost on the way
+        if (j == 4 and cycle == LOST) or (j == 6 and cycle in LOST5):
+            continue                                   # sent by the ECU, lost on the way
         if j == 2 and cycle == CORRUPT:
             data[3] ^= 0x10
         frame = can.Message(arbitration_id=layout.state_id(j), is_extended_id=False,
                             data=bytes(data))
-        bus.send(frame)
-        if j == 5 and cycle == REPEAT:
+        for _ in range(2 if j == 5 and cycle == REPEAT else 1):
             bus.send(frame)
-    send(layout.sensor(K), {"Cycle": cycle % 128, "AdhesionLimited": 0,
-                            "Velocity": round(v[K - 1], 4), "Position": round(x[K - 1], 4)})
+            sent.append((cycle, layout.state_id(j), bytes(data).hex()))
+    data = send(layout.sensor(K), {"Cycle": cycle % 128, "AdhesionLimited": 0,
+                                   "Velocity": round(v[K - 1], 4),
+                                   "Position": round(x[K - 1], 4)})
+    sent.append((cycle, layout.sensor_id(K), data.hex()))
     collect(time.monotonic() + 1.0, lambda m: m.arbitration_id == layout.command_id(K)
             and m.data[2] == cycle % 256)
 collect(time.monotonic() + 0.3)
 control(3, CYCLES)                                     # STOPPED
 code = ecu.wait(timeout=10)
-json.dump({"ready": ready, "exit": code, "frames": received}, open(out + "/plant.json", "w"))
+json.dump({"ready": ready, "exit": code, "frames": received, "sent": sent},
+          open(out + "/plant.json", "w"))
 bus.shutdown()
 '''
 
 
+def python_replay(sent: list, dt: float) -> list[tuple[int, str]]:
+    """What `ecu.node.EcuNode` (REALTIME, the C ECU's configuration) sends for the cycles'
+    frames the scripted plant sent: its state, command and diagnostics frames, in order.
+    Each cycle: the frames, then 0.6 T (past the 0.5 T deadline), then the rest."""
+    from bus.codec import Codec
+    from bus.layout import Mode, RunState
+    from ecu.controller import ConsensusBrakeController
+    from ecu.node import EcuNode
+
+    codec = Codec.for_carriages(6)
+    out: list[tuple[int, str]] = []
+    subscribers: dict[int, list] = {}
+
+    class Net:  # what EcuNode needs of a Network
+        def __init__(self) -> None:
+            self.codec = codec.clone()
+
+        def subscribe(self, frame_id, callback, *, port=None, on_error=None) -> None:
+            subscribers.setdefault(frame_id, []).append((callback, port, on_error))
+
+        def send(self, name, values) -> None:
+            out.append((self.codec.frame_id(name), self.codec.encode(name, values).hex()))
+
+    def deliver(frame_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        for callback, port, on_error in subscribers.get(frame_id, []):
+            try:
+                decoded = port.decode(data)
+            except Exception as error:  # DecodeError, as Network does
+                on_error(msg, error)
+                continue
+            callback(decoded, msg)
+
+    c = load_scenario("case1").build_controller(K - 1)
+    controller = ConsensusBrakeController(
+        index=c.index, mass=c.mass, dt=dt, curve=c.curve,
+        velocity_neighbours=c.velocity_neighbours,
+        displacement_offsets=c.displacement_offsets, gains=c.gains, switches=c.switches)
+    now = [0.0]
+    node = EcuNode(K, 6, dt, controller, Net(), neighbour_timeout=0.5 * dt,
+                   clock=lambda: now[0], plausible_accel=1e12)
+    plant = codec.clone()
+    for state in (RunState.STARTING, RunState.RUNNING):
+        deliver(layout.CONTROL_ID, plant.encode(layout.CONTROL, {
+            "RunState": int(state), "Carriages": 6, "CyclePeriod": round(dt * 1e6),
+            "Mode": int(Mode.REALTIME), "Cycle": 0}))
+    cycles = sorted({cycle for cycle, _, _ in sent})
+    for cycle in cycles:
+        for _, frame_id, data in (f for f in sent if f[0] == cycle):
+            deliver(frame_id, bytes.fromhex(data))
+        now[0] += 0.6 * dt
+        if node.deadline is not None and now[0] >= node.deadline:
+            node.on_deadline()
+        now[0] += 0.4 * dt
+    cyclic = {layout.state_id(K), layout.command_id(K), layout.diag_id(K)}
+    return [(i, d) for i, d in out if i in cyclic]
+
+
 def test_c_ecu_answers_neighbour_faults_over_socketcan(vcan_host, vcan_workdir: Path,
                                                        program: Path) -> None:
-    """REALTIME: a corrupted ECU_State_2 is rejected and counted, a lost ECU_State_4 is
-    a NONEWDATA check, and both cycles are computed with the held value after 0.5 T and
-    sent with Status DEGRADED; a repeated ECU_State_5 is dropped as REPEATED; the frames
-    after the gaps are OKSOMELOST (one lost, seen as missing)."""
+    """REALTIME: a corrupted ECU_State_2 is rejected and counted (no NONEWDATA: it came),
+    a lost ECU_State_4 is a NONEWDATA check, and both cycles are computed after 0.5 T with
+    the neighbour extrapolated and sent with Status DEGRADED; a repeated ECU_State_5 is
+    dropped as REPEATED; the frames after the gaps are OKSOMELOST (one lost). ECU_State_6
+    lost for 5 cycles: 3 extrapolated, then dropped, and refused for 3 more after it is
+    back (its E2E_SM is INVALID). Every state, command and diagnostics frame the program
+    sent is the one `ecu.node.EcuNode` sends for the same frames."""
     scenario = load_scenario("case1")
     text = c_ecu.config_text(scenario.build_controller(K - 1), K)
     text = text.replace("cycle_period_us = 1000", "cycle_period_us = 20000")
@@ -399,18 +467,25 @@ def test_c_ecu_answers_neighbour_faults_over_socketcan(vcan_host, vcan_workdir: 
     db = cantools.database.load_file(DBC)
     commands = [db.decode_message(i, bytes.fromhex(d), decode_choices=False)
                 for i, d in result["frames"] if i == layout.command_id(K)]
-    assert [c["Cycle"] for c in commands] == list(range(30))
+    assert [c["Cycle"] for c in commands] == list(range(45))
     degraded = [c["Cycle"] for c in commands if c["Status"] == 1]
-    assert degraded == [10, 20], degraded
+    assert degraded == [10, 20, *range(30, 38)], degraded
     stats = json.loads((vcan_workdir / "ecu3.json").read_text())
     assert stats["wrong_crc"] == {"0x141": 1}
     assert stats["repeated"] == {"0x144": 1}
-    assert stats["no_new_data"] == {"0x141": 1, "0x143": 1}
-    # the frame after each gap: one counter skipped, within the window the NONEWDATA
-    # check (and, for ECU_State_2, the WRONGCRC check) opened: OKSOMELOST
-    assert stats["some_lost"] == {"0x141": 1, "0x143": 1} == stats["lost"]
-    assert stats["cycles_degraded"] == 2 and stats["cycles_computed"] == 30
+    assert stats["no_new_data"] == {"0x143": 1, "0x145": 5}
+    # the frame after each gap: counters skipped, within the window the NONEWDATA checks
+    # (for ECU_State_2, the WRONGCRC check) opened: OKSOMELOST; ECU_State_6's is refused
+    assert stats["some_lost"] == {"0x141": 1, "0x143": 1}
+    assert stats["lost"] == {"0x141": 1, "0x143": 1, "0x145": 5}
+    assert stats["sm_invalid"] == {"0x145": 3}
+    assert stats["cycles_degraded"] == 10 and stats["cycles_computed"] == 45
+    assert stats["neighbour_drops"] == 1
     assert stats["e2e_sm"]["0x141"] == "VALID"  # one error in six is tolerated
+    assert stats["e2e_sm"]["0x145"] == "VALID"  # back after 4 clean frames
+    cyclic = {layout.state_id(K), layout.command_id(K), layout.diag_id(K)}
+    ours = [(i, d) for i, d in result["frames"] if i in cyclic]
+    assert ours == python_replay(result["sent"], 0.02)
     capture = vcan_workdir / "ecu3.log"
     with can.Logger(str(capture)) as log:
         for frame_id, data in result["frames"]:
