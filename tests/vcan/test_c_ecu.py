@@ -45,6 +45,8 @@ FULL = os.environ.get("RAILBRAKE_C_ECU_FULL", "").strip() in {"1", "true", "yes"
 CASE1_END = 2.0 if FULL else 0.1
 RUN_TIMEOUT = 1800.0 if FULL else 420.0
 K = 3
+#: pytest-timeout's per-test limit (pyproject: 600 s) would stop a full-length run first
+pytestmark = pytest.mark.timeout(2 * RUN_TIMEOUT + 300)
 
 
 def sh(*args: str | Path) -> str:
