@@ -13,14 +13,9 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from types import ModuleType
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.colors import Normalize
-from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 
 from hil.results.trace import Trace
 from plant.units import KMH_PER_MS
@@ -35,8 +30,21 @@ FIGURE_NAMES = ("velocity.png", "displacement.png", "tracking_error.png", "obser
 Progress = Callable[[int, int], None]
 
 
+def pyplot() -> ModuleType:
+    """matplotlib.pyplot on the Agg backend, imported on first use: importing matplotlib
+    takes about a second, which a run or an analysis without figures does not pay."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def carriage_colour(k: int, n: int) -> tuple[float, float, float, float]:
     """The colour of carriage k (1-based) of n in every figure: tab10, or viridis beyond 10."""
+    import matplotlib
+
     if n <= 10:
         return matplotlib.colormaps["tab10"](k - 1)
     return matplotlib.colormaps["viridis"](0.0 if n == 1 else (k - 1) / (n - 1))
@@ -44,6 +52,8 @@ def carriage_colour(k: int, n: int) -> tuple[float, float, float, float]:
 
 def coupler_colour(i: int, n: int) -> tuple[float, float, float, float]:
     """Coupler i (between carriages i and i+1): a palette of its own, not a carriage's."""
+    import matplotlib
+
     if n - 1 <= 8:
         return matplotlib.colormaps["Dark2"](i - 1)
     return matplotlib.colormaps["plasma"](0.85 * (i - 1) / max(n - 2, 1))
@@ -59,12 +69,17 @@ def carriage_legend(ax, fig, n: int, *, loc: str = "best", ncol: int = 2) -> Non
             if not lab.startswith("carriage")]
     if keep:
         ax.legend(*zip(*keep, strict=True), fontsize=7, loc=loc)
-    mappable = plt.cm.ScalarMappable(norm=Normalize(1, n), cmap="viridis")
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    mappable = ScalarMappable(norm=Normalize(1, n), cmap="viridis")
     fig.colorbar(mappable, ax=ax, label="carriage", pad=0.01)
 
 
 def force_axis(ax, values_kn: np.ndarray) -> None:
     """Symlog brake-force axis whose tick labels never overlap: 0, ±25, then decades."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+
     finite = values_kn[np.isfinite(values_kn)]
     top = float(finite.max()) if finite.size else FORCE_LINEAR_KN
     bottom = float(finite.min()) if finite.size else 0.0
@@ -111,13 +126,13 @@ def _zoom_windows(t: np.ndarray, events: Sequence[tuple[float, str]]) -> list[tu
 
 def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
 def _zoomed(t: np.ndarray, zooms, draw, ylabel: str, title: str, path: Path, n: int) -> Path:
     """The whole run on the left, then one narrow panel per zoom window."""
-    fig, axes = plt.subplots(1, 1 + len(zooms), figsize=(5 + 3.5 * len(zooms), 4),
+    fig, axes = pyplot().subplots(1, 1 + len(zooms), figsize=(5 + 3.5 * len(zooms), 4),
                              gridspec_kw={"width_ratios": [2] + [1] * len(zooms)},
                              layout="constrained")
     for ax, (t0, t1, name) in zip(axes, [(t[0], t[-1], "whole run"), *zooms], strict=True):
@@ -148,7 +163,7 @@ def brake_force_figure(tr: Trace, path: Path, title: str) -> Path:
     n, t = tr.n, tr.t
     ncols = 1 if n <= 3 else 2 if n <= 8 else 4
     nrows = math.ceil(n / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5 * ncols, 2.5 * nrows + 0.8),
+    fig, axes = pyplot().subplots(nrows, ncols, figsize=(5 * ncols, 2.5 * nrows + 0.8),
                              sharex=True, sharey=True, squeeze=False, layout="constrained")
     u, applied = tr.u / 1e3, tr.applied / 1e3
     known = bool(np.isfinite(applied).any())
@@ -191,6 +206,7 @@ def make_figures(trace: Trace, out: Path, *, title: str, band: tuple[float, ...]
     tr = trace.view()
     if tr.length == 0:
         return []
+    plt = pyplot()
     t, n = tr.t, tr.n
     paths: list[Path] = []
     zooms = _zoom_windows(t, events)
