@@ -31,6 +31,7 @@ from bus.dbcgen import carriages_of, generate_dbc, load_database
 from bus.errors import DecodeError
 from bus.layout import DEFAULT_BITRATE, CommandStatus, Mode, NodeState, RunState
 from hil.analysis import busstats
+from hil.analysis.bulk import decode_frames_bulk
 from hil.analysis.errors import AnalysisError
 from hil.analysis.feasibility import feasibility
 from hil.analysis.reader import ERROR, FD, CaptureFrames, read_capture
@@ -269,8 +270,13 @@ def _incomplete(published: Metrics, unavailable: dict[str, str]) -> dict[str, st
 
 
 def analyze(path: str | Path, *, dbc: str | Path | None = None,
-            bitrate: int = DEFAULT_BITRATE, progress: Progress | None = None) -> Analysis:
+            bitrate: int = DEFAULT_BITRATE, progress: Progress | None = None,
+            per_frame: bool = False) -> Analysis:
     """Analyse one capture (see the module docstring).
+
+    The decoding pass is `hil.analysis.bulk.decode_frames_bulk` (numpy); ``per_frame``
+    runs `rebuild.decode_frames` instead, frame by frame through `bus.codec.Codec`: the
+    same result, some 30 times slower (tests/unit/test_analyze_bulk.py compares them).
 
     Raises CaptureReadError (an AnalysisError) for a capture there is nothing to analyse
     in, DbcError for a --dbc that cannot be loaded: both bad input, exit code 2."""
@@ -286,7 +292,8 @@ def analyze(path: str | Path, *, dbc: str | Path | None = None,
     notes += frames.notes  # e.g. frames ignored for their timestamp
     db, n, dbc_info = _database(frames, dbc, notes)
     codec = Codec(db)  # fresh: its E2E receivers judge this capture only
-    decoded = decode_frames(frames, codec, n, progress=stage("decoding"))
+    decode = decode_frames if per_frame else decode_frames_bulk
+    decoded = decode(frames, codec, n, progress=stage("decoding"))
     dt, dt_source = _period(decoded, db)
     rebuilt = build_trace(decoded, n, dt=dt, dt_source=dt_source)
     notes += rebuilt.notes

@@ -91,11 +91,15 @@ class Decoded:
     origin_known: bool = False  # a RUNNING PLANT_Control said which cycle came first
     runs_started: int = 0
     cycle_offset: int = 0  # added to bus cycles to get trace rows
-    # per-cycle records (cycle, carriage, ...), turned into arrays by `build_trace`
-    sensors: list[tuple[int, int, float, float, int, float]] = field(default_factory=list)
-    states: list[tuple[int, int, float, float, int]] = field(default_factory=list)
-    commands: list[tuple[int, int, float, int, float]] = field(default_factory=list)
-    diags: list[tuple[int, int, int, float]] = field(default_factory=list)
+    # per-cycle records (cycle, carriage, ...), turned into arrays by `build_trace`; the
+    # bulk pass (hil.analysis.bulk) gives them as those arrays (float64, one row each)
+    sensors: list[tuple[int, int, float, float, int, float]] | np.ndarray = field(
+        default_factory=list)
+    states: list[tuple[int, int, float, float, int]] | np.ndarray = field(
+        default_factory=list)
+    commands: list[tuple[int, int, float, int, float]] | np.ndarray = field(
+        default_factory=list)
+    diags: list[tuple[int, int, int, float]] | np.ndarray = field(default_factory=list)
 
 
 def decode_frames(frames: CaptureFrames, codec: Codec, n: int,
@@ -115,7 +119,11 @@ def decode_frames(frames: CaptureFrames, codec: Codec, n: int,
     running = int(RunState.RUNNING)
     diag_names = [layout.DIAG_SIGNALS[DiagIndex(i)] for i in range(len(DiagIndex))]
     info_names = {int(p): layout.INFO_SIGNALS[p][0] for p in InfoPage}
-    sensors, states, commands, diags = out.sensors, out.states, out.commands, out.diags
+    sensors: list[tuple[int, int, float, float, int, float]] = []
+    states: list[tuple[int, int, float, float, int]] = []
+    commands: list[tuple[int, int, float, int, float]] = []
+    diags: list[tuple[int, int, int, float]] = []
+    out.sensors, out.states, out.commands, out.diags = sensors, states, commands, diags
     near: int | None = None  # cycle of the latest sensor burst (or the announced first)
     ids = frames.arbitration_id.tolist()
     flags = frames.flags.tolist()
@@ -281,7 +289,11 @@ def build_trace(decoded: Decoded, n: int, *, dt: float, dt_source: str) -> Rebui
     notes: list[str] = []
     offset = decoded.cycle_offset
     sensors = decoded.sensors
-    rows_all = max((s[0] for s in sensors), default=-1) + offset + 1
+    if isinstance(sensors, np.ndarray):
+        last = int(sensors[:, 0].max()) if len(sensors) else -1
+    else:
+        last = max((s[0] for s in sensors), default=-1)
+    rows_all = last + offset + 1
     rows_all = max(rows_all, 0)
     shape = (rows_all, n)
     v = np.full(shape, np.nan)
@@ -298,12 +310,12 @@ def build_trace(decoded: Decoded, n: int, *, dt: float, dt_source: str) -> Rebui
     duplicates: Counter[str] = Counter()
     outside: Counter[str] = Counter()
 
-    def rows_of(records: list, what: str, columns: int
+    def rows_of(records: list | np.ndarray, what: str, columns: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Records as an array, with their row and carriage; the first one of a cycle wins."""
-        if not records:
+        if len(records) == 0:
             return np.zeros((0, columns)), np.zeros(0, np.int64), np.zeros(0, np.int64)
-        arr = np.array(records, dtype=np.float64)  # cycles are exact in float64
+        arr = np.asarray(records, dtype=np.float64)  # cycles are exact in float64
         row = arr[:, 0].astype(np.int64) + offset
         carriage = arr[:, 1].astype(np.int64) - 1
         page = arr[:, 2].astype(np.int64) if what == "diag" else 0
