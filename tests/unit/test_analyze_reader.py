@@ -12,7 +12,15 @@ import pytest
 from bus.capture import open_capture
 from bus.codec import Codec
 from bus.frame import Frame
-from hil.analysis.reader import ERROR, EXTENDED, FD, REMOTE, CaptureReadError, read_capture
+from hil.analysis.reader import (
+    ERROR,
+    EXTENDED,
+    FD,
+    REMOTE,
+    CaptureReadError,
+    _read_log,
+    read_capture,
+)
 
 LINES = [
     "(1000.000001) vcan0 100#DF00C0AD3B6079FE T",
@@ -105,3 +113,105 @@ def test_other_formats_through_python_can(tmp_path: Path) -> None:
         assert got.data == [bytes(m.data) for m in frames]
         assert np.allclose(got.timestamp - got.timestamp[0],
                            [m.timestamp - 10.0 for m in frames], atol=2e-6)
+
+
+#: Lines that look like the usual line but are not quite, or are it in another spelling:
+#: the numpy path must leave each to the line-by-line parser, which decides.
+NEAR_MISSES = [
+    "(1000.000001)  vcan0 100#DF00C0AD3B6079FE",  # two spaces
+    "(1000.000001)\tvcan0 100#DF00C0AD3B6079FE",  # a tab
+    "(1000.000001) vcan0 100#DF00C0AD3B6079FE T\r",  # CRLF
+    "(1000.000001) vcan0 100#DF00C0AD3B6079FE\r",
+    "(1000.000001) vc\xa0n0 100#DF00C0AD3B6079FE",  # a non-breaking space splits in str
+    "(1000.000001) vc\x1cn0 100#DF00C0AD3B6079FE",  # so does a file separator
+    "(1000.000001) vcän0 100#DF00C0AD3B6079FE",  # not ASCII
+    "(1000.000001) vcan0 100#df00c0ad3b6079fe",  # lower case
+    "(1000.000001) vcan0 0x1#DF00C0AD3B6079FE",  # int("0x1", 16) is 1
+    "(1000.000001) vcan0 +1F#DF00C0AD3B6079FE",
+    "(1_000.000001) vcan0 100#DF00C0AD3B6079FE",  # float() takes underscores
+    "(1e3) vcan0 100#DF00C0AD3B6079FE",
+    "(+1000.5) vcan0 100#DF00C0AD3B6079FE",
+    "(1000) vcan0 100#DF00C0AD3B6079FE",  # no decimals
+    "(.5) vcan0 100#DF00C0AD3B6079FE",
+    "(5.) vcan0 100#DF00C0AD3B6079FE",
+    "(.) vcan0 100#DF00C0AD3B6079FE",
+    "(1.2.3) vcan0 100#DF00C0AD3B6079FE",
+    "(12345678901234567.5) vcan0 100#DF00C0AD3B6079FE",  # too many digits for the stamp
+    "(9007199254740993.0) vcan0 100#DF00C0AD3B6079FE",  # more than 2^53
+    "(1000.000001) vcan0 100#DF00C0AD3B6079FE X",
+    "(1000.000001) vcan0 100#DF00C0AD3B6079FE T R",
+    "(1000.000001) vcan0 100#DF00C0AD3B6079F",  # 15 digits
+    "(1000.000001) vcan0 100#DF00C0AD3B6079FEE",
+    "(1000.000001) vcan0 100##DF00C0AD3B6079F",
+    "(1000.000001) a-very-long-channel-name-here 100#DF00C0AD3B6079FE",
+    "(1000.000001) ) 100#DF00C0AD3B6079FE",
+    "(1000.000001) vcan0 1000#DF00C0AD3B6079FE",
+    "(1000.000001)vcan0 100#DF00C0AD3B6079FE",
+    "1000.000001) vcan0 100#DF00C0AD3B6079FE",
+    "(1000.000001 vcan0 100#DF00C0AD3B6079FE",
+    "   ",
+    "",
+    "(0.000000) c 7FF#0000000000000000 t",
+    "(123.456) can1 7fF#0123456789ABCDEF r",
+]
+
+
+def _by_line(path: Path):
+    return _read_log(path, None, vectorised=False)
+
+
+def _same_reading(path: Path) -> None:
+    fast, slow = _read_log(path, None), _by_line(path)
+    _same(fast, slow)
+    for name in ("lines", "bad_lines", "first_bad_line", "truncated_last_line", "reader"):
+        assert getattr(fast, name) == getattr(slow, name), name
+    assert np.array_equal(fast.data_u64, slow.data_u64)
+
+
+def test_numpy_path_equals_the_line_parser_on_near_misses(tmp_path: Path) -> None:
+    path = tmp_path / "near.log"
+    lines = [f"({1000 + i * 1e-4:.6f}) vcan0 {0x100 + i % 7:03X}#{i:016X}" for i in range(200)]
+    for i, odd in enumerate(NEAR_MISSES):
+        lines.insert(3 + 5 * i, odd)
+    path.write_bytes(("\n".join(lines) + "\n").encode("latin-1"))
+    _same_reading(path)
+    assert _by_line(path).bad_lines > 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_numpy_path_equals_the_line_parser_on_long_runs(tmp_path: Path, seed: int) -> None:
+    """Long runs of lines of one length (the 2-D path), stamps gaining a digit, odd lines
+    inside a run, random damage, a cut last line."""
+    rng = np.random.default_rng(seed)
+    lines = []
+    t = 9.99 - rng.random() * 0.2
+    for i in range(3000):
+        t += 1e-4
+        suffix = " T" if seed % 2 else (" R" if i % 3 == 0 else "")
+        data = rng.integers(0, 256, 8, dtype=np.uint8).tobytes().hex().upper()
+        line = f"({t:.6f}) can{seed} {rng.integers(0, 0x800):03X}#{data}{suffix}"
+        r = rng.random()
+        if r < 0.01:
+            line = NEAR_MISSES[int(rng.integers(len(NEAR_MISSES)))]
+        elif r < 0.02:
+            k = int(rng.integers(len(line)))
+            line = line[:k] + chr(int(rng.integers(32, 256))) + line[k + 1:]
+        elif r < 0.025:
+            line = line.replace("#", "##1", 1)
+        lines.append(line)
+    text = "\n".join(lines) + "\n" + ("(1.0) can0 10" if seed % 3 == 0 else "")
+    path = tmp_path / "runs.log"
+    path.write_bytes(text.encode("latin-1"))
+    _same_reading(path)
+
+
+def test_numpy_path_on_a_file_of_only_usual_lines(tmp_path: Path) -> None:
+    path = tmp_path / "usual.log"
+    lines = [f"({i * 0.001:.6f}) vcan0 {0x100 + i % 6:03X}#{i * 7919:016X} T"
+             for i in range(20000)]
+    path.write_text("\n".join(lines) + "\n", encoding="ascii")
+    frames = read_capture(path)
+    _same_reading(path)
+    assert len(frames) == 20000 and frames.bad_lines == 0
+    assert frames.timestamp[12345] == float("12.345000")
+    assert frames.data[3] == (3 * 7919).to_bytes(8, "big")

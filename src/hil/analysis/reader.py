@@ -1,22 +1,35 @@
 """Read a capture into flat arrays, keeping going past what a damaged file holds.
 
 Any format python-can's ``can.LogReader`` reads (.log, .asc, .blf, ...) goes through it.
-A candump ``-L`` ``.log`` goes through a line parser of our own instead: python-can's
-reader builds a ``can.Message`` per line (about 3.7 µs each, measured on 250 k frames),
-and stops at the first malformed line because it is a generator that raises. The fast
-path is about 3x faster, reports malformed lines one by one and keeps the rest, and is
-tested to give the same frames as ``can.LogReader`` (tests/unit/test_analyze_reader.py).
+A candump ``-L`` ``.log`` goes through a parser of our own instead: python-can's reader
+builds a ``can.Message`` per line (about 3.7 µs each, measured on 250 k frames, 11 s for
+the 1 M lines of a 25 s capture of case 1), and stops at the first malformed line
+because it is a generator that raises. Ours reports malformed lines one by one and keeps
+the rest, and is tested to give the same frames as ``can.LogReader``
+(tests/unit/test_analyze_reader.py).
+
+It reads the usual line, ``(1.000000) vcan0 123#0011223344556677 T`` (every line a
+capture of ours has), with numpy over the whole file: each part of the line is checked
+at its place (parenthesised decimal timestamp, one channel word, 3-digit ID, 16 hex
+digits, optional direction), the timestamp's digits become an integer N and the stamp
+N / 10^decimals, which is the float ``float()`` gives (both operands exact, the division
+correctly rounded). Any other line (remote, FD, extended or error frames, other
+lengths, another spacing, damage) goes through the line-by-line parser, and the frames
+are put back in file order: the result is the line-by-line parser's, about 10x faster.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import itertools
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import overload
 
 import can
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from hil.analysis.errors import CaptureReadError
 
@@ -30,8 +43,64 @@ _CAN_ERR_FLAG = 0x20000000  # candump's error-frame flag in the ID (linux/can/er
 _CAN_ERR_BUSERROR = 0x00000080
 _EFF_MASK = 0x1FFFFFFF
 _RX_TX = frozenset("TRtr")
+READER = "candump -L fast path"
 
 Progress = Callable[[int, int], None]
+
+
+class Payloads(Sequence[bytes]):
+    """The payloads of many frames in one buffer: a sequence of bytes, as a list of them
+    would be, without a million bytes objects (making them costs 0.3 s a million)."""
+
+    __slots__ = ("_blob", "_offsets", "_starts")
+
+    def __init__(self, blob: bytes, offsets: np.ndarray | None = None) -> None:
+        """``offsets``: where each payload starts in ``blob``, then the end (len + 1
+        entries); None when every payload is 8 bytes."""
+        self._blob = blob
+        self._offsets = offsets
+        self._starts: list[int] | None = None
+
+    def __len__(self) -> int:
+        return len(self._blob) // 8 if self._offsets is None else len(self._offsets) - 1
+
+    @overload
+    def __getitem__(self, index: int) -> bytes: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> list[bytes]: ...
+
+    def __getitem__(self, index: int | slice) -> bytes | list[bytes]:
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        size = len(self)
+        if index < 0:
+            index += size
+        if not 0 <= index < size:
+            raise IndexError("payload index out of range")
+        if self._offsets is None:
+            return self._blob[8 * index:8 * index + 8]
+        if self._starts is None:
+            self._starts = self._offsets.tolist()
+        return self._blob[self._starts[index]:self._starts[index + 1]]
+
+    def __iter__(self) -> Iterator[bytes]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sequence):
+            return NotImplemented
+        return len(self) == len(other) and all(a == b for a, b in zip(self, other,
+                                                                       strict=True))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def u64(self) -> np.ndarray | None:
+        """Every payload as a little-endian integer if every one is 8 bytes, else None."""
+        if self._offsets is None:
+            return np.frombuffer(self._blob, dtype="<u8").astype(np.uint64)
+        return None
 
 
 @dataclass
@@ -44,7 +113,7 @@ class CaptureFrames:
     arbitration_id: np.ndarray  # int64, without flags
     dlc: np.ndarray  # int64, data length in bytes (for remote frames the requested DLC)
     flags: np.ndarray  # uint8, EXTENDED | REMOTE | ERROR | FD
-    data: list[bytes]
+    data: Sequence[bytes]  # a list, or Payloads
     lines: int = 0  # text lines seen (0 for binary formats)
     bad_lines: int = 0  # lines that are not a frame
     first_bad_line: dict | None = None  # {"line": number, "text": ...}
@@ -58,6 +127,8 @@ class CaptureFrames:
     @cached_property
     def data_u64(self) -> np.ndarray:
         """Payloads as little-endian integers (byte 0 lowest), for vectorised work."""
+        if isinstance(self.data, Payloads) and (whole := self.data.u64()) is not None:
+            return whole
         if np.all(self.dlc == 8) and all(len(d) == 8 for d in self.data):
             joined = b"".join(self.data)  # the usual capture: every frame 8 bytes
         else:
@@ -103,32 +174,31 @@ def _parse_log_line(line: str) -> tuple[float, int, int, int, bytes]:
     return timestamp, can_id & _EFF_MASK, dlc, flags, data
 
 
-def _read_log(path: Path, progress: Progress | None) -> CaptureFrames:
-    try:
-        raw = path.read_bytes()
-    except OSError as error:
-        raise CaptureReadError(f"cannot read capture {str(path)!r}: {error}") from error
-    text = raw.decode("latin-1")  # never fails; non-ASCII lines are reported as bad lines
-    lines = text.split("\n")
-    truncated = None
-    if lines and lines[-1] == "":
-        lines.pop()
-    elif lines:
-        # candump and python-can end every line with a newline: one without was cut off.
-        last = lines.pop()
-        if last.strip():
-            truncated = {"line": len(lines) + 1, "text": last[:200]}
-    stamps: list[float] = []
-    ids: list[int] = []
-    dlcs: list[int] = []
-    flag_list: list[int] = []
-    data: list[bytes] = []
-    bad, first_bad = 0, None
-    total = len(lines)
+@dataclass
+class _Lines:
+    """Frames parsed line by line, with the number of the line each came from."""
+
+    numbers: list[int] = field(default_factory=list)
+    stamps: list[float] = field(default_factory=list)
+    ids: list[int] = field(default_factory=list)
+    dlcs: list[int] = field(default_factory=list)
+    flags: list[int] = field(default_factory=list)
+    data: list[bytes] = field(default_factory=list)
+    bad: int = 0
+    first_bad: dict | None = None
+
+
+def _parse_lines(numbered: Iterable[tuple[int, str]], total: int,
+                 progress: Progress | None) -> _Lines:
+    """The line-by-line parser: the usual line inlined, any other through
+    `_parse_log_line`; blank lines skipped, the others counted as bad lines."""
+    out = _Lines()
     every = max(total // 100, 1)
     parse = _parse_log_line
     rx_tx = _RX_TX
-    for number, line in enumerate(lines, 1):
+    numbers, stamps, ids, dlcs, flag_list, data = out.numbers, out.stamps, out.ids, \
+        out.dlcs, out.flags, out.data
+    for number, line in numbered:
         if progress is not None and number % every == 0:
             progress(number, total)
         parts = line.split()
@@ -144,6 +214,7 @@ def _read_log(path: Path, progress: Progress | None) -> CaptureFrames:
                 except ValueError:
                     pass
                 else:
+                    numbers.append(number)
                     stamps.append(t)
                     ids.append(can_id)
                     dlcs.append(8)
@@ -155,20 +226,235 @@ def _read_log(path: Path, progress: Progress | None) -> CaptureFrames:
         except (ValueError, IndexError):
             if not line.strip():
                 continue
-            bad += 1
-            if first_bad is None:
-                first_bad = {"line": number, "text": line[:200]}
+            out.bad += 1
+            if out.first_bad is None:
+                out.first_bad = {"line": number, "text": line[:200]}
             continue
+        numbers.append(number)
         stamps.append(t)
         ids.append(can_id)
         dlcs.append(dlc)
         flag_list.append(flags)
         data.append(payload)
+    return out
+
+
+def _hex_table() -> np.ndarray:
+    table = np.full(256, -1, dtype=np.int8)
+    for value, char in enumerate(b"0123456789abcdef"):
+        table[char] = value
+    for value, char in enumerate(b"ABCDEF", 10):
+        table[char] = value
+    return table
+
+
+_HEX_VALUE = _hex_table()
+_DIRECTION = np.zeros(256, dtype=bool)
+_DIRECTION[list(b"TRtr")] = True
+#: The usual line's first bytes read at once: "(", the stamp, ")" and the space after it.
+_STAMP_WINDOW = 24
+#: Longest channel name read with numpy (a longer one goes line by line).
+_CHANNEL_WINDOW = 16
+_MAX_STAMP_DIGITS = 17  # N < 10^17 fits int64; N <= 2^53 is checked too
+#: 10^k, exact as floats for k <= 22.
+_POW10 = np.array([float(f"1e{k}") for k in range(_STAMP_WINDOW)])
+_TAIL = 21  # " 123#" and 16 hex digits
+
+
+def _usual_lines(padded: np.ndarray, starts: np.ndarray, ends: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Which lines are the usual line (see the module docstring), and their timestamp,
+    ID and 8 payload bytes (rows of an (n, 8) array): what the line-by-line parser makes
+    of them. `padded` is the file with at least `_STAMP_WINDOW` + `_CHANNEL_WINDOW`
+    zero bytes after it; lines run from `starts` to `ends` (the newline)."""
+    n = len(starts)
+    rows = np.arange(n)
+    ok = ends - starts >= 27  # the shortest: "(.5) c 123#" and 16 hex digits
+    suffix = (padded[np.maximum(ends - 2, 0)] == ord(" ")) \
+        & _DIRECTION[padded[np.maximum(ends - 1, 0)]]
+    data_end = ends - 2 * suffix
+    tail = sliding_window_view(padded, _TAIL)[np.maximum(data_end - _TAIL, 0)]
+    ok &= (tail[:, 0] == ord(" ")) & (tail[:, 4] == ord("#"))
+    nibbles = _HEX_VALUE[tail[:, 5:]]
+    id_nibbles = _HEX_VALUE[tail[:, 1:4]].astype(np.int64)
+    ok &= (nibbles >= 0).all(axis=1) & (id_nibbles >= 0).all(axis=1)
+    head = sliding_window_view(padded, _STAMP_WINDOW)[starts]
+    close = np.argmax(head == ord(")"), axis=1)  # the first; 0 if there is none
+    dot = np.argmax(head == ord("."), axis=1)
+    ok &= (head[:, 0] == ord("(")) & (close >= 3) & (close <= _STAMP_WINDOW - 2) \
+        & (dot >= 1) & (dot < close)
+    ok &= head[rows, np.minimum(close + 1, _STAMP_WINDOW - 1)] == ord(" ")
+    # one word between the two spaces: printable ASCII (nothing str.split splits at)
+    channel = starts + close + 2
+    channel_length = data_end - _TAIL - channel
+    ok &= (channel_length >= 1) & (channel_length <= _CHANNEL_WINDOW)
+    word = sliding_window_view(padded, _CHANNEL_WINDOW)[np.minimum(
+        np.maximum(channel, 0), len(padded) - _CHANNEL_WINDOW)]
+    printable = (word - np.uint8(0x21)) <= np.uint8(0x7E - 0x21)
+    ok &= (printable | (np.arange(_CHANNEL_WINDOW) >= channel_length[:, None])).all(axis=1)
+    # the stamp: digits around one dot, as the integer N of all its digits, / 10^decimals
+    whole = np.zeros(n, dtype=np.int64)
+    decimals = np.zeros(n, dtype=np.int64)
+    layout = close * _STAMP_WINDOW + dot
+    for key in np.flatnonzero(np.bincount(layout[ok], minlength=1)).tolist():
+        end, point = divmod(key, _STAMP_WINDOW)
+        sel = np.flatnonzero(ok & (layout == key))
+        columns = [c for c in range(1, end) if c != point]
+        if len(columns) > _MAX_STAMP_DIGITS:
+            ok[sel] = False
+            continue
+        digits = head[sel][:, columns] - np.uint8(ord("0"))
+        weights = 10 ** np.arange(len(columns) - 1, -1, -1, dtype=np.int64)
+        whole[sel] = (digits.astype(np.int64) * weights).sum(axis=1)
+        decimals[sel] = end - point - 1
+        ok[sel[~(digits <= 9).all(axis=1)]] = False
+    ok &= whole <= 1 << 53
+    stamp = whole.astype(np.float64) / _POW10[decimals]
+    ident = (id_nibbles[:, 0] << 8) | (id_nibbles[:, 1] << 4) | id_nibbles[:, 2]
+    payload = ((nibbles[:, 0::2] << 4) | nibbles[:, 1::2]).astype(np.uint8)
+    return ok, stamp, ident, payload
+
+
+#: Runs of at least this many consecutive lines of one length are read as a 2-D array.
+_MIN_RUN = 64
+
+
+def _usual_block(block: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                              np.ndarray] | None:
+    """`_usual_lines` for lines of one length, as rows of `block` (newline last): the
+    first line's layout (where its ")", ".", spaces and "#" are) is checked column by
+    column on every row, without copying the rows. Rows of another layout are not ok;
+    None if the first line is not the usual line."""
+    width = block.shape[1] - 1  # the line without its newline
+    first = bytes(block[0, :width])
+    suffix = width >= 2 and first[-2] == ord(" ") and first[-1] in b"TRtr"
+    data_end = width - 2 if suffix else width
+    close = first.find(b")", 0, _STAMP_WINDOW)
+    dot = first.find(b".", 0, max(close, 0))
+    if not (close >= 3 and 1 <= dot < close and close - 2 <= _MAX_STAMP_DIGITS
+            and data_end - _TAIL - (close + 2) >= 1):
+        return None
+    ok = (block[:, 0] == ord("(")) & (block[:, close] == ord(")")) \
+        & (block[:, dot] == ord(".")) & (block[:, close + 1] == ord(" ")) \
+        & (block[:, data_end - _TAIL] == ord(" ")) & (block[:, data_end - 17] == ord("#"))
+    if suffix:
+        ok &= (block[:, width - 2] == ord(" ")) & _DIRECTION[block[:, width - 1]]
+    columns = [c for c in range(1, close) if c != dot]
+    digits = block[:, columns] - np.uint8(ord("0"))
+    ok &= (digits <= 9).all(axis=1)
+    word = block[:, close + 2:data_end - _TAIL] - np.uint8(0x21)
+    ok &= (word <= np.uint8(0x7E - 0x21)).all(axis=1)
+    nibbles = _HEX_VALUE[block[:, data_end - 16:data_end]]
+    id_nibbles = _HEX_VALUE[block[:, data_end - 20:data_end - 17]].astype(np.int64)
+    ok &= (nibbles >= 0).all(axis=1) & (id_nibbles >= 0).all(axis=1)
+    weights = 10 ** np.arange(len(columns) - 1, -1, -1, dtype=np.int64)
+    whole = digits.astype(np.int64) @ weights
+    ok &= whole <= 1 << 53
+    stamp = whole.astype(np.float64) / _POW10[close - dot - 1]
+    ident = (id_nibbles[:, 0] << 8) | (id_nibbles[:, 1] << 4) | id_nibbles[:, 2]
+    payload = ((nibbles[:, 0::2] << 4) | nibbles[:, 1::2]).astype(np.uint8)
+    return ok, stamp, ident, payload
+
+
+def _read_log(path: Path, progress: Progress | None, *, vectorised: bool = True
+              ) -> CaptureFrames:
+    """A candump -L file: the usual lines with numpy (unless not `vectorised`), any
+    other line by line."""
+    try:
+        raw = path.read_bytes()
+    except OSError as error:
+        raise CaptureReadError(f"cannot read capture {str(path)!r}: {error}") from error
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    newlines = np.flatnonzero(buf == ord("\n"))
+    total = len(newlines)  # complete lines; what follows the last newline was cut off
+    starts = np.concatenate([[0], newlines[:-1] + 1]).astype(np.int64) if total else \
+        np.zeros(0, dtype=np.int64)
+    last = raw[int(newlines[-1]) + 1:] if total else raw
+    # candump and python-can end every line with a newline: one without was cut off.
+    last_text = last.decode("latin-1")  # never fails; non-ASCII lines are bad lines
+    truncated = {"line": total + 1, "text": last_text[:200]} if last_text.strip() else None
+    if progress is not None:
+        progress(0, total)
+    usual = np.zeros(total, dtype=bool)
+    stamp = np.zeros(total)
+    ident = np.zeros(total, dtype=np.int64)
+    payload = np.zeros((total, 8), dtype=np.uint8)
+    if vectorised and total:
+        # runs of lines of one length (a capture's stamps grow a digit now and then)
+        size = np.diff(np.concatenate([[-1], newlines]))
+        edges = np.concatenate([[0], np.flatnonzero(np.diff(size)) + 1, [total]]).tolist()
+        for first, end in itertools.pairwise(edges):
+            if end - first < _MIN_RUN:
+                continue
+            width = int(size[first])
+            offset = int(starts[first])
+            got = _usual_block(buf[offset:offset + (end - first) * width].reshape(-1, width))
+            if got is not None:
+                usual[first:end], stamp[first:end], ident[first:end], \
+                    payload[first:end] = got
+        rest = np.flatnonzero(~usual)
+        if len(rest):  # the other lines one by one, with numpy
+            padded = np.frombuffer(raw + bytes(_STAMP_WINDOW + _CHANNEL_WINDOW),
+                                   dtype=np.uint8)
+            ok, line_stamp, line_ident, line_payload = _usual_lines(padded, starts[rest],
+                                                                    newlines[rest])
+            done = rest[ok]
+            usual[done] = True
+            stamp[done], ident[done], payload[done] = line_stamp[ok], line_ident[ok], \
+                line_payload[ok]
+    others = np.flatnonzero(~usual)
+    if len(others) > total // 2:  # mostly unusual lines: split the text once
+        lines = raw.decode("latin-1").split("\n")
+        numbered: Iterable[tuple[int, str]] = ((i + 1, lines[i]) for i in others.tolist())
+    else:
+        numbered = ((i + 1, raw[int(starts[i]):int(newlines[i])].decode("latin-1"))
+                    for i in others.tolist())
+    by_line = _parse_lines(numbered, total, progress)
+    keep = np.flatnonzero(usual)
+    if len(keep) == total:
+        keep_stamp, keep_ident, keep_payload = stamp, ident, payload
+    else:
+        keep_stamp, keep_ident, keep_payload = stamp[keep], ident[keep], payload[keep]
+    frames = _merge(path, keep, keep_stamp, keep_ident, keep_payload, by_line)
+    frames.lines = total + (truncated is not None)
+    frames.bad_lines, frames.first_bad_line = by_line.bad, by_line.first_bad
+    frames.truncated_last_line = truncated
+    if progress is not None:
+        progress(total, total)
+    return frames
+
+
+def _merge(path: Path, usual: np.ndarray, stamp: np.ndarray, ident: np.ndarray,
+           payload: np.ndarray, rest: _Lines) -> CaptureFrames:
+    """The frames of the usual lines (line indices `usual`) and of the others, in file
+    order."""
+    count = len(usual)
+    if not rest.numbers:  # the usual capture: every line the usual line
+        frames = CaptureFrames(
+            path, READER, stamp, ident.astype(np.int64), np.full(count, 8, dtype=np.int64),
+            np.zeros(count, dtype=np.uint8), Payloads(payload.tobytes()))
+        frames.__dict__["data_u64"] = payload.view("<u8").reshape(count).astype(np.uint64)
+        return frames
+    number = np.concatenate([usual + 1, np.array(rest.numbers, dtype=np.int64)])
+    order = np.argsort(number, kind="stable")
+    lengths = np.concatenate([np.full(count, 8, dtype=np.int64),
+                              np.array([len(d) for d in rest.data], dtype=np.int64)])[order]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    place = np.empty(len(order), dtype=np.int64)
+    place[order] = np.arange(len(order))  # where each frame goes
+    blob = np.zeros(int(offsets[-1]), dtype=np.uint8)
+    blob[offsets[place[:count]][:, None] + np.arange(8)] = payload
+    for i, data in zip(place[count:].tolist(), rest.data, strict=True):
+        blob[offsets[i]:offsets[i] + len(data)] = np.frombuffer(data, dtype=np.uint8)
     return CaptureFrames(
-        path, "candump -L fast path", np.array(stamps, dtype=np.float64),
-        np.array(ids, dtype=np.int64), np.array(dlcs, dtype=np.int64),
-        np.array(flag_list, dtype=np.uint8), data, lines=total + (truncated is not None),
-        bad_lines=bad, first_bad_line=first_bad, truncated_last_line=truncated)
+        path, READER,
+        np.concatenate([stamp, np.array(rest.stamps, dtype=np.float64)])[order],
+        np.concatenate([ident.astype(np.int64), np.array(rest.ids, dtype=np.int64)])[order],
+        np.concatenate([np.full(count, 8, dtype=np.int64),
+                        np.array(rest.dlcs, dtype=np.int64)])[order],
+        np.concatenate([np.zeros(count, dtype=np.uint8),
+                        np.array(rest.flags, dtype=np.uint8)])[order],
+        Payloads(blob.tobytes(), offsets))
 
 
 def _read_python_can(path: Path, progress: Progress | None) -> CaptureFrames:
@@ -230,7 +516,7 @@ def _finite_only(frames: CaptureFrames) -> CaptureFrames:
     index = np.flatnonzero(keep)
     return CaptureFrames(
         frames.path, frames.reader, t[keep], frames.arbitration_id[keep], frames.dlc[keep],
-        frames.flags[keep], [frames.data[i] for i in index], lines=frames.lines,
+        frames.flags[keep], [frames.data[i] for i in index.tolist()], lines=frames.lines,
         bad_lines=frames.bad_lines, first_bad_line=frames.first_bad_line,
         truncated_last_line=frames.truncated_last_line, reader_error=frames.reader_error,
         notes=frames.notes)
