@@ -41,22 +41,25 @@ def _stuff_tables() -> tuple[np.ndarray, np.ndarray]:
 
     ``NEXT[k, s, b]`` and ``COUNT[k, s, b]``: state after, and stuff bits inserted by, the
     k most significant bits of b (k = 1..8) from state s; `bus.timing.stuff_count`'s rule.
+    Built for every (s, b) at once (a loop over them costs 80 ms at every import).
     """
     nxt = np.zeros((9, 10, 256), dtype=np.int64)
     count = np.zeros((9, 10, 256), dtype=np.int64)
+    state = np.arange(10)[:, None]
+    byte = np.arange(256)[None, :]
     for k in range(1, 9):
-        for s in range(10):
-            for b in range(256):
-                last, run, n = s // 5, s % 5, 0
-                for i in range(k):
-                    bit = (b >> (7 - i)) & 1
-                    run = run + 1 if bit == last else 1
-                    last = bit
-                    if run == 5:
-                        n += 1
-                        last, run = 1 - bit, 1
-                nxt[k, s, b] = 5 * last + run
-                count[k, s, b] = n
+        last = np.broadcast_to(state // 5, (10, 256))
+        run = np.broadcast_to(state % 5, (10, 256))
+        n = np.zeros((10, 256), dtype=np.int64)
+        for i in range(k):
+            bit = np.broadcast_to((byte >> (7 - i)) & 1, (10, 256))
+            run = np.where(bit == last, run + 1, 1)
+            stuffed = run == 5
+            n = n + stuffed
+            last = np.where(stuffed, 1 - bit, bit)
+            run = np.where(stuffed, 1, run)
+        nxt[k] = 5 * last + run
+        count[k] = n
     return nxt, count
 
 
@@ -113,13 +116,44 @@ def _crc15_feed(crc: np.ndarray, chunk: np.ndarray, k: int) -> np.ndarray:
     return crc
 
 
+def _header(ident: np.ndarray, size: int, ext: bool, rtr: bool
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """CRC-15 register, stuffing state and stuff bits after SOF..DLC of these IDs, and
+    the header's length in bits."""
+    rtr_bit = 1 if rtr else 0
+    if ext:
+        # SOF, base ID 11, SRR 1, IDE 1, ID extension 18, RTR, r1 0, r0 0, DLC 4
+        head = ((ident >> 18) << 27) | (0b11 << 25) | ((ident & 0x3FFFF) << 7) \
+            | (rtr_bit << 6) | size
+        width = 39
+    else:
+        # SOF, ID 11, RTR, IDE 0, r0 0, DLC 4
+        head, width = (ident << 7) | (rtr_bit << 6) | size, 19
+    crc = np.zeros(len(ident), dtype=np.int64)
+    state = np.full(len(ident), _START_STATE, dtype=np.int64)
+    stuffed = np.zeros(len(ident), dtype=np.int64)
+    for chunk, k in _chunks(head, width):
+        crc = _crc15_feed(crc, chunk, k)
+        code = _COMB16[state * 65536 + chunk] if k == 16 else _COMB8[k][state * 256 + chunk]
+        stuffed += code & 7
+        state = code >> 3
+    return crc, state, stuffed, width
+
+
+#: The 16-bit tables in the smallest types that hold them, for the bulk path: fewer
+#: cache misses over a million look-ups (values: CRC < 2^15, state * 8 + count < 80).
+_CRC16_SMALL = _CRC16.astype(np.uint16)
+_COMB16_SMALL = _COMB16.astype(np.uint8)
+
+
 def exact_bits_many(arbitration_id: np.ndarray, dlc: np.ndarray, data_u64: np.ndarray,
                     extended: np.ndarray, remote: np.ndarray) -> np.ndarray:
     """`bus.timing.exact_bits` of every classic frame (DLC 0..8), IFS included.
 
     Frames are grouped by (DLC, extended, remote), so every frame of a group has the same
-    layout; the bit stream SOF..CRC is then fed in chunks of 16 or fewer bits (header,
-    data bytes, CRC) to the CRC-15 and to the stuffing automaton.
+    layout. The header (SOF..DLC) depends on the ID alone: its CRC-15 register, stuffing
+    state and stuff bits are computed once per ID; the data bytes (in 16-bit chunks) and
+    the CRC then go through the CRC-15 and the stuffing automaton for every frame.
     """
     arbitration_id = np.asarray(arbitration_id, dtype=np.int64)
     dlc = np.asarray(dlc, dtype=np.int64)
@@ -133,32 +167,32 @@ def exact_bits_many(arbitration_id: np.ndarray, dlc: np.ndarray, data_u64: np.nd
     wire = data_u64.astype(">u8").view(np.uint64).astype(np.int64) if len(dlc) else \
         np.zeros(0, np.int64)
     groups = dlc * 4 + extended * 2 + remote
-    for group in np.unique(groups):
-        sel = np.flatnonzero(groups == group)
-        size, ext, rtr = int(group) // 4, bool(group & 2), bool(group & 1)
+    for group in np.flatnonzero(np.bincount(groups, minlength=1)).tolist():
+        sel = np.flatnonzero(groups == group) if len(groups) else groups
+        size, ext, rtr = group // 4, bool(group & 2), bool(group & 1)
+        # the header of each distinct ID (a standard ID is its low 11 bits in the frame)
         ident = arbitration_id[sel]
-        rtr_bit = 1 if rtr else 0
         if ext:
-            # SOF, base ID 11, SRR 1, IDE 1, ID extension 18, RTR, r1 0, r0 0, DLC 4
-            head = ((ident >> 18) << 27) | (0b11 << 25) | ((ident & 0x3FFFF) << 7) \
-                | (rtr_bit << 6) | size
-            chunks = _chunks(head, 39)
+            ids, which = np.unique(ident, return_inverse=True)
         else:
-            # SOF, ID 11, RTR, IDE 0, r0 0, DLC 4
-            chunks = _chunks((ident << 7) | (rtr_bit << 6) | size, 19)
+            ids, which = np.arange(1 << 11), ident & 0x7FF
+        crc_ids, state_ids, stuffed_ids, length = _header(ids, size, ext, rtr)
+        crc, state, stuffed = crc_ids[which], state_ids[which], stuffed_ids[which]
         if size and not rtr:
             field = (wire[sel] >> (8 * (8 - size))) & ((1 << (8 * size)) - 1) \
                 if size < 8 else wire[sel]
-            chunks += _chunks(field, 8 * size)
-        crc = np.zeros(len(sel), dtype=np.int64)
-        for chunk, k in chunks:
-            crc = _crc15_feed(crc, chunk, k)
-        chunks += _chunks(crc, 15)
-        state = np.full(len(sel), _START_STATE, dtype=np.int64)
-        stuffed = np.zeros(len(sel), dtype=np.int64)
-        length = 0
-        for chunk, k in chunks:
-            code = _COMB16[state * 65536 + chunk] if k == 16 else _COMB8[k][state * 256 + chunk]
+            for chunk, k in _chunks(field, 8 * size):
+                if k == 16:
+                    crc = _CRC16_SMALL[((crc << 1) ^ chunk) & 0xFFFF].astype(np.int64)
+                    code = _COMB16_SMALL[state * 65536 + chunk].astype(np.int64)
+                else:
+                    crc = _crc15_feed(crc, chunk, k)
+                    code = _COMB8[k][state * 256 + chunk]
+                stuffed += code & 7
+                state = code >> 3
+                length += k
+        for chunk, k in _chunks(crc, 15):
+            code = _COMB8[k][state * 256 + chunk]
             stuffed += code & 7
             state = code >> 3
             length += k
