@@ -250,7 +250,14 @@ def write_figures(a: Analysis, out: Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from hil.results.figures import FIGURE_NAMES, carriage_colour, force_axis, make_figures
+    from hil.results.figures import (
+        FIGURE_NAMES,
+        carriage_colour,
+        force_axis,
+        make_figures,
+        plot_line,
+        plot_steps,
+    )
 
     paths: list[Path] = []
     band = a.rebuilt.run_info.band
@@ -310,11 +317,12 @@ def write_figures(a: Analysis, out: Path,
         t, n = tr.t, tr.n
         for i in range(n):
             colour = carriage_colour(i + 1, n)
-            axes[0].plot(t, tr.v[:, i] * KMH_PER_MS, lw=0.8, color=colour, label=f"{i + 1}")
-            axes[1].plot(t, tr.u[:, i] / 1e3, lw=0.8, color=colour)
-            axes[2].plot(t, tr.phi_hat[:, i] / 1e3, lw=0.8, color=colour)
-            axes[3].step(t, np.nan_to_num(tr.limited[:, i]) * 0.8 + i, where="post", lw=0.8,
-                         color=colour)
+            plot_line(axes[0], t, tr.v[:, i] * KMH_PER_MS, lw=0.8, color=colour,
+                      label=f"{i + 1}")
+            plot_line(axes[1], t, tr.u[:, i] / 1e3, lw=0.8, color=colour)
+            plot_line(axes[2], t, tr.phi_hat[:, i] / 1e3, lw=0.8, color=colour)
+            plot_steps(axes[3], t, np.nan_to_num(tr.limited[:, i]) * 0.8 + i, lw=0.8,
+                       color=colour)
         axes[0].set_ylabel("Velocity [km/h]")
         axes[1].set_ylabel("BrakeForce [kN]\n(linear within ±50)")
         force_axis(axes[1], tr.u / 1e3)

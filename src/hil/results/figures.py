@@ -24,6 +24,9 @@ from plant.units import KMH_PER_MS
 FORCE_LINEAR_KN = 50.0
 #: Up to this many carriages each gets a legend entry; beyond, a colour bar says which.
 LEGEND_MAX = 10
+#: A solid line of more than 4 x this many points is drawn through the extremes of this
+#: many equal spans of its x range (`envelope`): more spans than any axes has pixels.
+LINE_SPANS = 2048
 FIGURE_NAMES = ("velocity.png", "displacement.png", "tracking_error.png", "observer_c{c}.png",
                 "brake_force.png")
 
@@ -39,6 +42,73 @@ def pyplot() -> ModuleType:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def envelope(x: np.ndarray, y: np.ndarray, spans: int = LINE_SPANS
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a solid line (x ascending) that draw it: in each of `spans` equal
+    spans of x the first, the last, the lowest and the highest point, and every NaN
+    with its neighbours (where the line breaks). Through them the line covers the same
+    range in every span as through all points, so at fewer pixels than spans across
+    the axes it draws the same picture (up to antialiasing) with a fraction of the
+    points: a 25 s trace has 25 000 per line. Limits (autoscale) are the same too:
+    the first, last, lowest and highest points are kept."""
+    count = len(y)
+    if count <= 4 * spans:
+        return x, y
+    finite = ~np.isnan(y)
+    if not finite.any():
+        return x[:1], y[:1]  # draws nothing, as the whole line would
+    width = float(x[-1] - x[0])
+    if not width > 0:
+        return x, y
+    span = np.minimum(((x - x[0]) * (spans / width)).astype(np.int64), spans - 1)
+    starts = np.flatnonzero(np.diff(span, prepend=-1))
+    ends = np.append(starts[1:], count)
+    which = np.repeat(np.arange(len(starts)), ends - starts)
+    index = np.arange(count)
+    keep = np.zeros(count, dtype=bool)
+    keep[starts] = keep[ends - 1] = True
+    for values, extreme in ((np.where(finite, y, np.inf), np.minimum),
+                            (np.where(finite, y, -np.inf), np.maximum)):
+        at = extreme.reduceat(values, starts)
+        first = np.minimum.reduceat(np.where(values == at[which], index, count), starts)
+        keep[first[first < count]] = True
+    if not finite.all():
+        gaps = ~finite
+        keep |= gaps
+        keep[1:] |= gaps[:-1]
+        keep[:-1] |= gaps[1:]
+    sel = np.flatnonzero(keep)
+    return x[sel], y[sel]
+
+
+#: Agg snaps a path of horizontal and vertical segments to whole pixels only when it has
+#: at most this many vertices (matplotlib's path_converters.h, SNAP_AUTO).
+SNAP_MAX_VERTICES = 1024
+
+
+def plot_line(ax, x: np.ndarray, y: np.ndarray, *fmt: str, **kwargs):
+    """``ax.plot(x, y, ...)`` of a solid line through `envelope`'s points. A thinned line
+    is not snapped to pixels, as the whole one is not: it has more vertices than
+    SNAP_MAX_VERTICES, and a flat stretch of few points would be snapped."""
+    thin_x, thin_y = envelope(x, y)
+    if len(thin_y) < len(y):
+        kwargs.setdefault("snap", False)
+    return ax.plot(thin_x, thin_y, *fmt, **kwargs)
+
+
+def plot_steps(ax, x: np.ndarray, y: np.ndarray, **kwargs):
+    """``ax.step(x, y, where="post", ...)`` through the points where the level changes
+    (the first, the last and every one whose value differs from the one before): the
+    same path, and snapped only if the whole one would be (2n - 1 vertices)."""
+    if len(y) > 2:
+        keep = np.ones(len(y), dtype=bool)
+        keep[1:-1] = y[1:-1] != y[:-2]  # NaN differs from everything: kept
+        if 2 * len(y) - 1 > SNAP_MAX_VERTICES:
+            kwargs.setdefault("snap", False)
+        x, y = x[keep], y[keep]
+    return ax.step(x, y, where="post", **kwargs)
 
 
 def carriage_colour(k: int, n: int) -> tuple[float, float, float, float]:
@@ -149,8 +219,8 @@ def _zoomed(t: np.ndarray, zooms, draw, ylabel: str, title: str, path: Path, n: 
 def _per_carriage(ax, t, values, label_fmt: str, scale: float = 1.0) -> None:
     n = values.shape[1]
     for i in range(n):
-        ax.plot(t, values[:, i] * scale, lw=1.0, color=carriage_colour(i + 1, n),
-                label=label_fmt.format(i + 1))
+        plot_line(ax, t, values[:, i] * scale, lw=1.0, color=carriage_colour(i + 1, n),
+                  label=label_fmt.format(i + 1))
 
 
 def brake_force_figure(tr: Trace, path: Path, title: str) -> Path:
@@ -173,11 +243,11 @@ def brake_force_figure(tr: Trace, path: Path, title: str) -> Path:
             ax.set_visible(False)
             continue
         colour = carriage_colour(i + 1, n)
-        ax.plot(t, u[:, i], lw=0.8, color=colour, alpha=0.4 if known else 1.0,
-                label="demand u (ECU command)")
+        plot_line(ax, t, u[:, i], lw=0.8, color=colour, alpha=0.4 if known else 1.0,
+                  label="demand u (ECU command)")
         if known:
-            ax.plot(t, applied[:, i], lw=1.5, color=colour, zorder=3,
-                    label="applied (after the adhesion limit)")
+            plot_line(ax, t, applied[:, i], lw=1.5, color=colour, zorder=3,
+                      label="applied (after the adhesion limit)")
         else:  # a legend entry without a line: there is nothing to draw
             ax.plot([], [], ls="none", label="applied: not on the bus")
         force_axis(ax, np.concatenate([u.ravel(), applied.ravel()]))
@@ -229,8 +299,8 @@ def make_figures(trace: Trace, out: Path, *, title: str, band: tuple[float, ...]
 
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
     for i in range(n - 1):
-        ax.plot(t, tr.dl[:, i] * 100.0, lw=1.0, color=coupler_colour(i + 1, n),
-                label=f"coupler {i + 1}–{i + 2}")
+        plot_line(ax, t, tr.dl[:, i] * 100.0, lw=1.0, color=coupler_colour(i + 1, n),
+                  label=f"coupler {i + 1}–{i + 2}")
     for j, b in enumerate(band):
         ax.axhline(b * 100, color="r", ls=":", lw=1,
                    label="band θ1, θ2" if j == 0 else None)
@@ -261,8 +331,8 @@ def make_figures(trace: Trace, out: Path, *, title: str, band: tuple[float, ...]
     axes[0].set_ylabel("lumped disturbance [kN]")
     axes[0].legend(fontsize=8)
     axes[0].grid(alpha=0.3)
-    axes[1].plot(t, (tr.phi_hat[:, c] - tr.phi[:, c]) / 1e3, color=colour, lw=0.8,
-                 label=f"φ̂{c + 1} − φ{c + 1}")
+    plot_line(axes[1], t, (tr.phi_hat[:, c] - tr.phi[:, c]) / 1e3, color=colour, lw=0.8,
+              label=f"φ̂{c + 1} − φ{c + 1}")
     axes[1].set_ylabel("error [kN]")
     axes[1].set_xlabel("t [s]")
     axes[1].legend(fontsize=8)
