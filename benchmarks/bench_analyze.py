@@ -1,10 +1,14 @@
 """Speed of `hil analyze` on a capture of at least 1 M frames.
 
-Run: ``python benchmarks/bench_analyze.py [--capture FILE] [--work DIR]``.
+Run: ``python benchmarks/bench_analyze.py [--capture FILE] [--work DIR] [--repeat N]``.
 Without ``--capture`` it first makes one: ``hil run case1 --out DIR --no-figures``, the
-whole 25 s of case 1 over the embedded bus, 1 050 090 frames (about 20-40 s). It then
-times the command as a user runs it (a fresh interpreter, wall clock, with and without
-figures) and, in this process, each stage, and prints frames per second.
+whole 25 s of case 1 over the embedded bus, 1 050 090 frames (one to two minutes). It
+then times the command as a user runs it (a fresh interpreter, wall clock, with and
+without figures; the best of N runs, with the process time of that run and the load
+average before it: on a shared machine the wall clock is noisy) and, in this process,
+each stage, and prints frames per second. The stages in parentheses are the slower
+ways the analysis keeps for reference (the line-by-line reader, python-can's LogReader,
+the per-frame decoding pass through `bus.codec.Codec`).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -33,10 +38,19 @@ def _cpu() -> str:
 
 def _hil(*args: str) -> float:
     """Wall time of one `hil` command in a fresh interpreter."""
+    return _hil_timed(*args)[0]
+
+
+def _hil_timed(*args: str) -> tuple[float, float]:
+    """(wall time, process time: user + system) of one `hil` command in a fresh
+    interpreter."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run([sys.executable, "-m", "hil.cli", *args], check=True, cwd=REPO,
                    stdout=subprocess.DEVNULL)
-    return time.perf_counter() - start
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def stages(capture: Path, out: Path) -> list[tuple[str, float]]:
@@ -45,22 +59,30 @@ def stages(capture: Path, out: Path) -> list[tuple[str, float]]:
 
     from bus.codec import Codec
     from hil.analysis import busstats
+    from hil.analysis.bulk import decode_frames_bulk
     from hil.analysis.output import format_report, write_figures
     from hil.analysis.pipeline import analyze, write_outputs
-    from hil.analysis.reader import read_capture
+    from hil.analysis.reader import _read_log, read_capture
     from hil.analysis.rebuild import build_trace, decode_frames
 
     times = []
     t = time.perf_counter()
     frames = read_capture(capture)
-    times.append(("read (candump -L fast path)", time.perf_counter() - t))
+    times.append(("read (candump -L, numpy)", time.perf_counter() - t))
+    if capture.suffix == ".log":
+        t = time.perf_counter()
+        _read_log(capture, None, vectorised=False)
+        times.append(("(read line by line instead)", time.perf_counter() - t))
     t = time.perf_counter()
     read_capture(capture, fast=False)
     times.append(("(read with can.LogReader instead)", time.perf_counter() - t))
     codec = Codec.for_carriages(6)
     t = time.perf_counter()
-    decoded = decode_frames(frames, codec, 6)
-    times.append(("decode + E2E (Codec.decode per frame)", time.perf_counter() - t))
+    decoded = decode_frames_bulk(frames, codec, 6)
+    times.append(("decode + E2E (numpy, hil.analysis.bulk)", time.perf_counter() - t))
+    t = time.perf_counter()
+    decode_frames(frames, codec, 6)
+    times.append(("(decode + E2E with Codec.decode per frame)", time.perf_counter() - t))
     t = time.perf_counter()
     build_trace(decoded, 6, dt=0.001, dt_source="benchmark")
     times.append(("rebuild the trace", time.perf_counter() - t))
@@ -86,6 +108,8 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--capture", type=Path, help="capture to analyse (default: make one)")
     parser.add_argument("--work", type=Path, help="directory for the run and the outputs")
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="runs of each command, the best reported (default 3)")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-analyze-"))
     capture = args.capture
@@ -104,9 +128,16 @@ def main() -> int:
     print(f"capture: {capture} ({frames} frames, {capture.stat().st_size / 1e6:.0f} MB)")
     out = work / "analysis"
     for label, extra in (("with figures", []), ("--no-figures", ["--no-figures"])):
-        wall = _hil("analyze", str(capture), "--out", str(out), *extra)
+        runs = []
+        for _ in range(max(args.repeat, 1)):
+            load = os.getloadavg()[0]
+            runs.append((*_hil_timed("analyze", str(capture), "--out", str(out), "-q",
+                                     *extra), load))
+        wall, cpu, load = min(runs)
         print(f"hil analyze {capture.name} --out {out.name} {' '.join(extra)}: {wall:.2f} s "
-              f"wall, {frames / wall:,.0f} frames/s ({label}, interpreter start included)")
+              f"wall, {frames / wall:,.0f} frames/s ({label}, interpreter start included; "
+              f"best of {len(runs)}, process time {cpu:.2f} s = {frames / cpu:,.0f} "
+              f"frames/s, load average {load:.2f} before it)")
     print("stages in one process:")
     for label, seconds in stages(capture, out):
         print(f"  {label:<46}{seconds:7.2f} s  {frames / seconds:>12,.0f} frames/s")
