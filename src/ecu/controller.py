@@ -19,6 +19,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from itertools import repeat
+from operator import itemgetter, sub
+from typing import NamedTuple
 
 from ecu.observer import ObserverGains, SlidingModeObserver
 
@@ -66,9 +69,12 @@ class BrakingCurve:
         return -self.decel if self.v0 - self.decel * t > 0.0 else 0.0
 
 
-@dataclass(frozen=True)
-class ControlOutput:
-    """Brake demand and diagnostics of one control period."""
+class ControlOutput(NamedTuple):
+    """Brake demand and diagnostics of one control period.
+
+    Immutable like the frozen dataclass it was, and a tenth of its cost to build (a
+    frozen dataclass's __init__ took 2 µs, half of a controller step at n = 6).
+    """
 
     u: float
     u1: float
@@ -122,6 +128,14 @@ class ConsensusBrakeController:
         lo, hi = g.theta1 / g.length_unit, g.theta2 / g.length_unit
         margin = g.barrier_margin * (hi - lo)
         self._band = (lo, hi, lo + margin, hi - margin)
+        # what `step` reads each period, looked up once (gains, switches and neighbours are
+        # fixed for the controller's life): the neighbours' velocities in the order of
+        # `velocity_neighbours` come out of one C-level itemgetter call
+        nb = self.velocity_neighbours
+        self._velocities = (itemgetter(*nb) if len(nb) > 1
+                            else (lambda m, j=nb[0]: (m[j],)) if nb else (lambda m: ()))
+        self._offsets = tuple(self.displacement_offsets.items())
+        self._relative = self.switches.consensus or self.switches.potential
 
     def step(
         self,
@@ -143,20 +157,25 @@ class ConsensusBrakeController:
 
         u1 = u2 = 0.0
         saturated = False
-        if sw.consensus or sw.potential:
-            velocity_sum = sum(v - neighbour_v[j] for j in self.velocity_neighbours)
+        if self._relative:
+            # Σ_j (v - v_j) in neighbour order, summed by sum() as ever (its result, not
+            # a rearrangement: (n-1) v - Σ v_j would round differently)
+            velocity_sum = sum(map(sub, repeat(v), self._velocities(neighbour_v)))
             velocity_sum += g.pinning * (v - v_ref)
             displacement_sum = 0.0
             gradient_sum = 0.0
             lo, hi, lo_in, hi_in = self._band
-            for j, offset in self.displacement_offsets.items():
+            unit = g.length_unit
+            for j, offset in self._offsets:
                 xi = x - neighbour_x[j] - offset
                 displacement_sum += xi
-                s = xi / g.length_unit
+                s = xi / unit
                 if s < lo_in or s > hi_in:
                     saturated = True
                     s = min(max(s, lo_in), hi_in)
-                gradient_sum += barrier_gradient(s, lo, hi)
+                # barrier_gradient(s, lo, hi), written out (same operations, same order)
+                w = (s - lo) * (hi - s)
+                gradient_sum += 2.0 * (2.0 * s - lo - hi) / (w * w)
             if sw.consensus:
                 u1 = m * (g.alpha1 * velocity_sum + g.alpha2 * displacement_sum)
             if sw.potential:
@@ -168,4 +187,7 @@ class ConsensusBrakeController:
             u3 += phi_hat
         u = u1 + u2 + u3
         self.observer.predict(u)
-        return ControlOutput(u, u1, u2, u3, phi_hat, v_ref, saturated)
+        return _output((u, u1, u2, u3, phi_hat, v_ref, saturated))
+
+
+_output = ControlOutput._make  # tuple.__new__ without the keyword-handling __new__

@@ -52,6 +52,8 @@ class SlidingModeObserver:
         self._alpha = 1.0 - math.exp(-gains.bandwidth * dt)
         self._layer1 = gains.layer_periods * gains.gamma1 * dt
         self._layer2 = gains.layer_periods * gains.gamma2 * dt
+        self._gamma1 = gains.gamma1
+        self._gamma2 = gains.gamma2
         self.x_hat: float | None = None
         self.v_hat = 0.0
         self.e1 = 0.0
@@ -77,12 +79,25 @@ class SlidingModeObserver:
         """
         if self.x_hat is None or brake_limited:
             self.x_hat, self.v_hat = x, v
-        self.e1 = x - self.x_hat
-        self.e2 = v - self.v_hat
-        self._s1 = self.gains.gamma1 * switching(self.e1, self._layer1)
-        self._s2 = self.gains.gamma2 * switching(self.e2, self._layer2)
+        e1 = self.e1 = x - self.x_hat
+        e2 = self.e2 = v - self.v_hat
+        # gamma * switching(e, layer), written out (same operations, same order)
+        layer = self._layer1
+        if layer <= 0.0:
+            r = 1.0 if e1 > 0.0 else (-1.0 if e1 < 0.0 else 0.0)
+        else:
+            r = e1 / layer
+            r = 1.0 if r > 1.0 else (-1.0 if r < -1.0 else r)
+        self._s1 = self._gamma1 * r
+        layer = self._layer2
+        if layer <= 0.0:
+            r = 1.0 if e2 > 0.0 else (-1.0 if e2 < 0.0 else 0.0)
+        else:
+            r = e2 / layer
+            r = 1.0 if r > 1.0 else (-1.0 if r < -1.0 else r)
+        s2 = self._s2 = self._gamma2 * r
         if not brake_limited:
-            self._phi_acc += self._alpha * (self._s2 - self._phi_acc)
+            self._phi_acc += self._alpha * (s2 - self._phi_acc)
         return self.mass * self._phi_acc
 
     def predict(self, brake_demand: float) -> None:
