@@ -27,6 +27,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import repeat
 
 from plant.actuators import ActuatorState, actuator_step, settled
 from plant.adhesion import mu0_for_level, wheel_step
@@ -205,63 +206,151 @@ class TrainModel:
         self.x = [float(v) for v in x0]
         self.v = [float(v) for v in v0]
         self._inv_mass = [1.0 / m for m in params.masses]
+        self._tables(params)
+
+    def _tables(self, p: TrainParams) -> None:
+        """What the force evaluation reads per carriage and coupler, looked up once (the
+        params are frozen): the same numbers `_forces` used to fetch from `p` each call,
+        and the parts of each term that do not change within a run, computed as the
+        terms compute them (m·g and 0.004·m are the first product of eq. (5)'s terms)."""
+        n = p.n
+        self._couplers = tuple(zip(p.gaps, p.stiffness, p.hardening, strict=True))
+        self._carriages = tuple((c0, c1, c2, inv) for (c0, c1, c2), inv
+                                in zip(p.davis, self._inv_mass, strict=True))
+        mg = [m * GRAVITY for m in p.masses]
+        cm = [CURVE_RESISTANCE_COEFF * m for m in p.masses]
+        self._mass_terms = tuple(zip(mg, cm, strict=True))
+        pts = p.track.points
+        self._track_pos = [q.position for q in pts]
+        # segment k joins points k and k+1: (start, length, grade, Δgrade, curvature, Δcurv.)
+        self._segments = [(a.position, b.position - a.position, a.grade, b.grade - a.grade,
+                           a.curvature, b.curvature - a.curvature)
+                          for a, b in itertools.pairwise(pts)]
+        # the track term of each carriage in each region r = bisect_right(positions, x)
+        # where it does not depend on x: before the first point (r = 0), after the last
+        # (r = len), and on a segment without change (w·0 is a zero of Δ's sign for every
+        # w >= 0, so the term is that of w = 0); None on a segment that changes
+        region: list[tuple[float, float] | None] = [(pts[0].grade, pts[0].curvature)]
+        region += [(g0 + 0.0 * dg, c0 + 0.0 * dc) if dg == 0.0 and dc == 0.0 else None
+                   for _, _, g0, dg, c0, dc in self._segments]
+        region.append((pts[-1].grade, pts[-1].curvature))
+        self._region_terms = [None if gc is None else [g * gc[0] + c * gc[1] for g, c
+                                                       in self._mass_terms] for gc in region]
+        self._carriage_regions = [tuple(None if terms is None else terms[i]
+                                        for terms in self._region_terms) for i in range(n)]
+        # one point: the grade and curvature are the same everywhere, so is their term
+        self._track_fixed = self._region_terms[0] if len(pts) == 1 else None
+        self._disturbances = p.disturbances
+        self._no_disturbance = [0.0] * n  # shared by the RK4 stages; never handed out
+        # adhesion: the cap μ m g of each carriage without events (None: unlimited), and
+        # each carriage's events in the params' order (the latest-starting wins)
+        self._caps = [None if mu is None else mu * m * GRAVITY
+                      for mu, m in zip(p.base_adhesion, p.masses, strict=True)]
+        events: dict[int, list[AdhesionEvent]] = {}
+        for ev in p.adhesion_events:
+            if 0 <= ev.carriage < n:
+                events.setdefault(ev.carriage, []).append(ev)
+        self._events = {i: tuple(evs) for i, evs in events.items()}
 
     # -- forces -------------------------------------------------------------------------
+    def _track_terms(self, x: Sequence[float]) -> list[float]:
+        """m g sin θ + 0.004 m D of each carriage at its position (eq. (5), `TrackProfile.at`
+        and `track_resistance` written out: the same operations in the same order)."""
+        fixed = self._track_fixed
+        if fixed is not None:
+            return fixed
+        regions = list(map(bisect.bisect_right, repeat(self._track_pos), x))
+        first = regions[0]
+        if regions.count(first) == len(regions):  # the whole train in one region
+            terms = self._region_terms[first]
+            if terms is not None:
+                return terms
+        segments = self._segments
+        out = []
+        for xi, r, (mg, cm), by_region in zip(x, regions, self._mass_terms,
+                                              self._carriage_regions, strict=True):
+            term = by_region[r]
+            if term is None:
+                start, length, g0, dg, c0, dc = segments[r - 1]
+                w = (xi - start) / length
+                term = mg * (g0 + w * dg) + cm * (c0 + w * dc)
+            out.append(term)
+        return out
+
+    def _disturbance(self, t: float) -> list[float]:
+        """d_i(t) of each carriage, a new list."""
+        disturbance = [0.0] * self.params.n
+        for d in self._disturbances:
+            disturbance[d.carriage] += d.force(t)
+        return disturbance
+
     def _forces(self, t: float, x: Sequence[float], v: Sequence[float]):
         """Coupler deformations and forces, resistances, disturbances and φ at (t, x, v).
 
-        The hot loop of every harness (four calls a step): `coupler_force`,
-        `davis_resistance` and `track_resistance` are written out here with the same
-        operations in the same order, so the numbers are theirs to the bit (a test holds
-        the ideal trace bit for bit), without a Python call per carriage and term.
+        The truth of each period (once a step): `coupler_force`, `davis_resistance` and
+        `track_resistance` are written out here with the same operations in the same
+        order, so the numbers are theirs to the bit (a test holds the ideal trace bit for
+        bit), without a Python call per carriage and term. `_accel` is the same
+        arithmetic for the RK4 stages, which need only the accelerations.
         """
-        p = self.params
-        n = p.n
-        gaps, stiffness, hardening = p.gaps, p.stiffness, p.hardening
-        deformation = [x[i] - x[i + 1] - gaps[i] for i in range(n - 1)]
-        coupler = [stiffness[i] * (1.0 + hardening[i] * d * d) * d
-                   for i, d in enumerate(deformation)]
-        resistance = []
-        at, masses, davis = p.track.at, p.masses, p.davis
-        for i in range(n):
-            c0, c1, c2 = davis[i]
-            vi = v[i]
-            if vi == 0.0:
-                running = 0.0
-            else:
-                speed = abs(vi)
-                running = math.copysign(c0 + c1 * speed + c2 * speed * speed, vi)
-            grade, curvature = at(x[i])
-            m = masses[i]
-            resistance.append(running + (m * GRAVITY * grade
-                                         + CURVE_RESISTANCE_COEFF * m * curvature))
-        disturbance = [0.0] * n
-        for d in p.disturbances:
-            disturbance[d.carriage] += d.force(t)
-        phi = []
-        for i in range(n):
-            ahead = coupler[i - 1] if i > 0 else 0.0
-            behind = coupler[i] if i < n - 1 else 0.0
-            phi.append(ahead - behind - resistance[i] + disturbance[i])
+        copysign = math.copysign
+        deformation = [xa - xb - gap for xa, xb, (gap, _, _)
+                       in zip(x, x[1:], self._couplers, strict=False)]
+        coupler = [k * (1.0 + e * d * d) * d
+                   for d, (_, k, e) in zip(deformation, self._couplers, strict=True)]
+        resistance = [(copysign(c0 + c1 * (speed := abs(vi)) + c2 * speed * speed, vi)
+                       if vi != 0.0 else 0.0) + track
+                      for vi, (c0, c1, c2, _), track
+                      in zip(v, self._carriages, self._track_terms(x), strict=True)]
+        disturbance = self._disturbance(t)
+        # φ_i = Φ_{i-1} - Φ_i - f_i + d_i, with Φ_0 = Φ_n = 0 (no coupler beyond the ends)
+        phi = [ahead - behind - f + d for ahead, behind, f, d
+               in zip([0.0, *coupler], [*coupler, 0.0], resistance, disturbance, strict=True)]
         return deformation, coupler, resistance, disturbance, phi
 
-    def _accel(self, t: float, x: Sequence[float], v: Sequence[float],
-               brake: Sequence[float]) -> list[float]:
-        phi = self._forces(t, x, v)[4]
-        inv = self._inv_mass
-        return [(phi[i] - brake[i]) * inv[i] for i in range(len(x))]
+    def _accel(self, x: Sequence[float], v: Sequence[float], brake: Sequence[float],
+               disturbance: Sequence[float]) -> list[float]:
+        """dv/dt = (φ - F) / m at (x, v): `_forces`'s arithmetic fused into one pass per
+        carriage, with the disturbance d(t) of the stage's time given."""
+        copysign = math.copysign
+        coupler = [k * (1.0 + e * (d := xa - xb - gap) * d) * d
+                   for xa, xb, (gap, k, e) in zip(x, x[1:], self._couplers, strict=False)]
+        return [(ahead - behind
+                 - ((copysign(c0 + c1 * (speed := abs(vi)) + c2 * speed * speed, vi)
+                     if vi != 0.0 else 0.0) + track)
+                 + d - b) * inv
+                for ahead, behind, vi, (c0, c1, c2, inv), track, d, b
+                in zip([0.0, *coupler], [*coupler, 0.0], v, self._carriages,
+                       self._track_terms(x), disturbance, brake, strict=True)]
+
+    def _stage_disturbance(self, t: float) -> list[float]:
+        return self._disturbance(t) if self._disturbances else self._no_disturbance
 
     def apply_adhesion(self, t: float, demand: Sequence[float]) -> tuple[list[float], list[bool]]:
         """Brake force each carriage can transmit: |F| <= μ m g (the braking capacity)."""
+        caps = self._caps
+        if self._events:  # `TrainParams.adhesion` for the carriages that have events
+            caps = list(caps)
+            base, masses = self.params.base_adhesion, self.params.masses
+            for i, events in self._events.items():
+                mu = base[i]
+                for ev in events:
+                    if ev.start <= t < ev.start + ev.duration:
+                        mu = ev.mu
+                caps[i] = None if mu is None else mu * masses[i] * GRAVITY
         applied, limited = [], []
-        for i, u in enumerate(demand):
-            mu = self.params.adhesion(i, t)
-            if mu is None:
+        for u, cap in zip(demand, caps, strict=True):
+            if cap is None:
                 applied.append(float(u))
                 limited.append(False)
                 continue
-            cap = mu * self.params.masses[i] * GRAVITY
-            f = min(max(float(u), -cap), cap)
+            # min(max(u, -cap), cap), as the builtins compare (NaN passes through)
+            f = float(u)
+            low = -cap
+            if low > f:
+                f = low
+            if cap < f:
+                f = cap
             applied.append(f)
             limited.append(f != u)
         return applied, limited
@@ -286,27 +375,30 @@ class TrainModel:
                    phi: Sequence[float] | None = None) -> None:
         """Classical RK4 over dt with the carriage forces `brake` held. `phi`: the forces at
         (t, x, v) when the caller has them already (the truth of the period's start): the
-        first stage then costs no force evaluation (four per step, not five)."""
+        first stage then costs no force evaluation (four per step, not five). The two
+        midpoint stages share their d(t + dt/2)."""
         t, x, v = self.t, self.x, self.v
-        n = len(x)
         h2 = 0.5 * dt
+        accel = self._accel
         if phi is None:
-            a1 = self._accel(t, x, v, brake)
+            a1 = accel(x, v, brake, self._stage_disturbance(t))
         else:
-            inv = self._inv_mass
-            a1 = [(phi[i] - brake[i]) * inv[i] for i in range(n)]
-        x2 = [x[i] + h2 * v[i] for i in range(n)]
-        v2 = [v[i] + h2 * a1[i] for i in range(n)]
-        a2 = self._accel(t + h2, x2, v2, brake)
-        x3 = [x[i] + h2 * v2[i] for i in range(n)]
-        v3 = [v[i] + h2 * a2[i] for i in range(n)]
-        a3 = self._accel(t + h2, x3, v3, brake)
-        x4 = [x[i] + dt * v3[i] for i in range(n)]
-        v4 = [v[i] + dt * a3[i] for i in range(n)]
-        a4 = self._accel(t + dt, x4, v4, brake)
+            a1 = [(f - b) * inv for f, b, inv in zip(phi, brake, self._inv_mass, strict=True)]
+        mid = self._stage_disturbance(t + h2)
+        x2 = [xi + h2 * vi for xi, vi in zip(x, v, strict=True)]
+        v2 = [vi + h2 * ai for vi, ai in zip(v, a1, strict=True)]
+        a2 = accel(x2, v2, brake, mid)
+        x3 = [xi + h2 * vi for xi, vi in zip(x, v2, strict=True)]
+        v3 = [vi + h2 * ai for vi, ai in zip(v, a2, strict=True)]
+        a3 = accel(x3, v3, brake, mid)
+        x4 = [xi + dt * vi for xi, vi in zip(x, v3, strict=True)]
+        v4 = [vi + dt * ai for vi, ai in zip(v, a3, strict=True)]
+        a4 = accel(x4, v4, brake, self._stage_disturbance(t + dt))
         h6 = dt / 6.0
-        self.x = [x[i] + h6 * (v[i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i]) for i in range(n)]
-        self.v = [v[i] + h6 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i]) for i in range(n)]
+        self.x = [xi + h6 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+                  for xi, k1, k2, k3, k4 in zip(x, v, v2, v3, v4, strict=True)]
+        self.v = [vi + h6 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+                  for vi, k1, k2, k3, k4 in zip(v, a1, a2, a3, a4, strict=True)]
         self.steps += 1
         self.t = self.steps * dt
 
