@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from itertools import repeat
 
+from plant import rk4
 from plant.actuators import ActuatorState, actuator_step, settled
 from plant.adhesion import mu0_for_level, wheel_step
 from plant.brakes import BrakeConfig
@@ -240,6 +241,11 @@ class TrainModel:
                                         for terms in self._region_terms) for i in range(n)]
         # one point: the grade and curvature are the same everywhere, so is their term
         self._track_fixed = self._region_terms[0] if len(pts) == 1 else None
+        # [lo, hi) of each region whose term is fixed (NaN, which no position is in: none)
+        edges = [-math.inf, *self._track_pos, math.inf]
+        self._region_bounds = [(edges[r], edges[r + 1]) if terms is not None
+                               else (math.nan, math.nan)
+                               for r, terms in enumerate(self._region_terms)]
         self._disturbances = p.disturbances
         self._no_disturbance = [0.0] * n  # shared by the RK4 stages; never handed out
         # adhesion: the cap μ m g of each carriage without events (None: unlimited), and
@@ -251,6 +257,10 @@ class TrainModel:
             if 0 <= ev.carriage < n:
                 events.setdefault(ev.carriage, []).append(ev)
         self._events = {i: tuple(evs) for i, evs in events.items()}
+        # the step written out for this n (plant.rk4); None: the list code below
+        self._rk4: rk4.Rk4 | None = rk4.compiled(n, bool(p.disturbances))
+        self._rk4_constants = rk4.constants(p.gaps, p.stiffness, p.hardening, p.davis,
+                                            self._inv_mass)
 
     # -- forces -------------------------------------------------------------------------
     def _track_terms(self, x: Sequence[float]) -> list[float]:
@@ -366,10 +376,34 @@ class TrainModel:
 
     # -- integration --------------------------------------------------------------------
     def step(self, demand: Sequence[float], dt: float) -> PlantTruth:
-        """Hold `demand` for dt, integrate with RK4; return the truth at the period's start."""
-        truth = self.truth(demand)
-        self._integrate(truth.applied, dt, truth.phi)
-        return truth
+        """Hold `demand` for dt, integrate with RK4; return the truth at the period's start.
+
+        Runs `plant.rk4`'s written-out step, which computes what `truth` and `_integrate`
+        compute, to the bit, at a third of their cost; with `_rk4` None it runs those."""
+        fast = self._rk4
+        if fast is None:
+            truth = self.truth(demand)
+            self._integrate(truth.applied, dt, truth.phi)
+            return truth
+        t, x, v = self.t, self.x, self.v
+        demand = list(demand) if demand is not None else [0.0] * self.params.n
+        applied, limited = self.apply_adhesion(t, demand)
+        h2 = 0.5 * dt
+        if self._disturbances:
+            d1 = self._disturbance(t)
+            d2, d4 = self._disturbance(t + h2), self._disturbance(t + dt)
+        else:
+            d1, d2, d4 = [0.0] * self.params.n, None, None
+        # the region of the lead carriage: the whole train is usually in it
+        region = bisect.bisect_right(self._track_pos, x[0])
+        lo, hi = self._region_bounds[region]
+        deformation, coupler, resistance, phi, self.x, self.v = fast(
+            x, v, applied, d1, d2, d4, h2, dt, dt / 6.0, lo, hi, self._region_terms[region],
+            self._track_terms, self._rk4_constants)
+        self.steps += 1
+        self.t = self.steps * dt
+        return PlantTruth(t, list(x), list(v), deformation, coupler, resistance, d1, phi,
+                          demand, applied, limited)
 
     def _integrate(self, brake: Sequence[float], dt: float,
                    phi: Sequence[float] | None = None) -> None:
