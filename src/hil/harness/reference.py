@@ -11,9 +11,12 @@ step with `RunawayError` holding the trace so far (every row finite): the detect
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Protocol
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
+import numpy as np
+
+from ecu.controller import ControlOutput
 from hil.harness.runaway import RunawayCheck, runaway_of, runaway_speed
 from hil.results.trace import Trace
 from hil.scenario import Scenario
@@ -46,6 +49,70 @@ class IdealLink:
         return phi_hat, u1, u2, u3
 
 
+# Trace arrays and the PlantTruth lists that fill them (Trace.record_truth's pairs)
+_TRUTH_ROWS = (("v", "v"), ("x", "x"), ("phi", "phi"), ("applied", "applied"),
+               ("limited", "limited"), ("dl", "deformation"), ("coupler", "coupler"))
+_DIAG_ROWS = ("phi_hat", "u1", "u2", "u3")  # the order of Link.diag
+# run_reference unpacks a step's ControlOutputs by column
+assert ControlOutput._fields[:5] == ("u", "u1", "u2", "u3", "phi_hat")
+
+
+class _Rows:
+    """The trace's rows, gathered in flat lists and written a block at a time.
+
+    `Trace.record` costs a numpy row assignment per signal and step (14 a step, a
+    microsecond each at n = 6); here a step extends flat lists and `flush` converts each
+    signal's block with one np.array call. The values are those `record` writes (numpy
+    converts a float, bool or int the same way in both); `flush` writes what is pending,
+    so a run that stops (`RunawayError` holds the trace) keeps every row it made."""
+
+    BLOCK = 256  # steps per flush
+
+    def __init__(self, trace: Trace, v_ref: Callable[[float], float], dt: float) -> None:
+        self.trace, self.v_ref, self.dt = trace, v_ref, dt
+        self.start = 0  # the row of the first pending step
+        self.pending = 0
+        self.t: list[float] = []
+        self.lists: dict[str, list] = {name: [] for name in
+                                       [a for a, _ in _TRUTH_ROWS] + ["slip", "wsp", "u",
+                                                                      *_DIAG_ROWS]}
+        self._zero = [0.0] * trace.n
+
+    def add(self, truth: Any, demand: Sequence[float], diag: Sequence[Sequence[float]]
+            ) -> None:
+        """One step: the plant's truth, the demand held over it and the ECUs' (phi_hat,
+        u1, u2, u3), each a row of n values."""
+        lists = self.lists
+        self.t.append(truth.t)
+        for name, attr in _TRUTH_ROWS:
+            lists[name].extend(getattr(truth, attr))
+        # the ideal plant has no wheel: no slip, no WSP (as Trace.record_truth)
+        lists["slip"].extend(getattr(truth, "slip", self._zero))
+        lists["wsp"].extend(getattr(truth, "wsp", self._zero))
+        lists["u"].extend(demand)
+        for name, row in zip(_DIAG_ROWS, diag, strict=True):
+            lists[name].extend(row)
+        self.pending += 1
+        if self.pending == self.BLOCK:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        tr, k0 = self.trace, self.start
+        k1 = k0 + self.pending
+        rows = slice(k0, k1)
+        tr.t[rows] = self.t
+        tr.v_ref[rows] = [self.v_ref(k * self.dt) for k in range(k0, k1)]
+        for name, values in self.lists.items():
+            block = getattr(tr, name)[rows]
+            block[...] = np.array(values, dtype=float).reshape(block.shape)
+            values.clear()
+        self.t.clear()
+        tr.length = max(tr.length, k1)
+        self.start, self.pending = k1, 0
+
+
 def run_reference(
     scenario: Scenario,
     *,
@@ -57,29 +124,46 @@ def run_reference(
     Raises `RunawayError` (holding the trace so far) at the first step that diverges.
     """
     link = link or IdealLink()
+    ideal = type(link) is IdealLink  # values pass unchanged: no per-value calls
     n, dt, steps = scenario.n, scenario.dt, scenario.steps
     model = scenario.build_model()
     controllers = [scenario.build_controller(i) for i in range(n)]
+    laws = [c.step for c in controllers]
     trace = Trace.allocate(n, steps, scenario.params.masses)
+    rows = _Rows(trace, scenario.curve.velocity, dt)
     limited = [False] * n
     every = max(steps // 200, 1)
-    runaway = RunawayCheck(scenario, trace)
-    for k in range(steps):
-        t = k * dt
-        measured = [link.sensor(model.v[i], model.x[i]) for i in range(n)]
-        vs = {i: m[0] for i, m in enumerate(measured)}
-        xs = {i: m[1] for i, m in enumerate(measured)}
-        outs = [c.step(t, xs[i], vs[i], vs, xs, limited[i]) for i, c in enumerate(controllers)]
-        demand = [link.command(o.u) for o in outs]
-        truth = model.step(demand, dt)
-        diags = [link.diag(o.phi_hat, o.u1, o.u2, o.u3) for o in outs]
-        trace.record(k, truth, scenario.curve.velocity(t), demand,
-                     [d[1] for d in diags], [d[2] for d in diags], [d[3] for d in diags],
-                     [d[0] for d in diags])
-        limited = truth.limited
-        runaway.check(t, model.v, model.x, truth.deformation)
-        if progress and k % every == 0:
-            progress(k, steps)
+    check = RunawayCheck(scenario, trace).check
+    step, add = model.step, rows.add
+    try:
+        for k in range(steps):
+            t = k * dt
+            if ideal:
+                x, v = model.x, model.v
+                vs, xs = dict(enumerate(v)), dict(enumerate(x))
+                outs = [law(t, xi, vi, vs, xs, lim)
+                        for law, xi, vi, lim in zip(laws, x, v, limited, strict=True)]
+                # ControlOutput's columns: u, u1, u2, u3, phi_hat, ...
+                u, u1, u2, u3, phi_hat = list(zip(*outs, strict=True))[:5]
+                demand = list(u)
+                diag: Sequence[Sequence[float]] = (phi_hat, u1, u2, u3)
+            else:
+                measured = [link.sensor(model.v[i], model.x[i]) for i in range(n)]
+                vs = {i: m[0] for i, m in enumerate(measured)}
+                xs = {i: m[1] for i, m in enumerate(measured)}
+                outs = [c.step(t, xs[i], vs[i], vs, xs, limited[i])
+                        for i, c in enumerate(controllers)]
+                demand = [link.command(o.u) for o in outs]
+                diag = list(zip(*[link.diag(o.phi_hat, o.u1, o.u2, o.u3) for o in outs],
+                                strict=True))
+            truth = step(demand, dt)
+            add(truth, demand, diag)
+            limited = truth.limited
+            check(t, model.v, model.x, truth.deformation)
+            if progress and k % every == 0:
+                progress(k, steps)
+    finally:
+        rows.flush()  # also the rows of a run that stopped (RunawayError holds the trace)
     if progress:
         progress(steps, steps)
     return trace
