@@ -241,11 +241,15 @@ class TrainModel:
                                         for terms in self._region_terms) for i in range(n)]
         # one point: the grade and curvature are the same everywhere, so is their term
         self._track_fixed = self._region_terms[0] if len(pts) == 1 else None
-        # [lo, hi) of each region whose term is fixed (NaN, which no position is in: none)
+        # plant.rk4's view of region r for carriage i: [lo, hi), the fixed term (None on a
+        # changing segment) and that segment's (start, length, grade, Δgrade, curvature,
+        # Δcurvature); zeros where the term is fixed
         edges = [-math.inf, *self._track_pos, math.inf]
-        self._region_bounds = [(edges[r], edges[r + 1]) if terms is not None
-                               else (math.nan, math.nan)
-                               for r, terms in enumerate(self._region_terms)]
+        self._region_params = [
+            [(edges[r], edges[r + 1], fixed, *(self._segments[r - 1] if fixed is None
+                                               else (0.0,) * 6))
+             for r, fixed in enumerate(by_region)]
+            for by_region in self._carriage_regions]
         self._disturbances = p.disturbances
         self._no_disturbance = [0.0] * n  # shared by the RK4 stages; never handed out
         # adhesion: the cap μ m g of each carriage without events (None: unlimited), and
@@ -260,7 +264,7 @@ class TrainModel:
         # the step written out for this n (plant.rk4); None: the list code below
         self._rk4: rk4.Rk4 | None = rk4.compiled(n, bool(p.disturbances))
         self._rk4_constants = rk4.constants(p.gaps, p.stiffness, p.hardening, p.davis,
-                                            self._inv_mass)
+                                            self._inv_mass, self._mass_terms)
 
     # -- forces -------------------------------------------------------------------------
     def _track_terms(self, x: Sequence[float]) -> list[float]:
@@ -275,17 +279,19 @@ class TrainModel:
             terms = self._region_terms[first]
             if terms is not None:
                 return terms
-        segments = self._segments
-        out = []
-        for xi, r, (mg, cm), by_region in zip(x, regions, self._mass_terms,
-                                              self._carriage_regions, strict=True):
-            term = by_region[r]
-            if term is None:
-                start, length, g0, dg, c0, dc = segments[r - 1]
-                w = (xi - start) / length
-                term = mg * (g0 + w * dg) + cm * (c0 + w * dc)
-            out.append(term)
-        return out
+        return [self._track_term(xi, i, r) for i, (xi, r) in enumerate(zip(x, regions,
+                                                                         strict=True))]
+
+    def _track_term(self, x: float, i: int, region: int | None = None) -> float:
+        """The track term of carriage i at position x (in `region`, if known)."""
+        r = bisect.bisect_right(self._track_pos, x) if region is None else region
+        term = self._carriage_regions[i][r]
+        if term is None:
+            start, length, g0, dg, c0, dc = self._segments[r - 1]
+            mg, cm = self._mass_terms[i]
+            w = (x - start) / length
+            term = mg * (g0 + w * dg) + cm * (c0 + w * dc)
+        return term
 
     def _disturbance(self, t: float) -> list[float]:
         """d_i(t) of each carriage, a new list."""
@@ -394,12 +400,14 @@ class TrainModel:
             d2, d4 = self._disturbance(t + h2), self._disturbance(t + dt)
         else:
             d1, d2, d4 = [0.0] * self.params.n, None, None
-        # the region of the lead carriage: the whole train is usually in it
-        region = bisect.bisect_right(self._track_pos, x[0])
-        lo, hi = self._region_bounds[region]
+        # each carriage's track region at the period's start (plant.rk4 checks that the
+        # stages stay in it)
+        params = self._region_params
+        regions = [params[i][r] for i, r in enumerate(map(bisect.bisect_right,
+                                                          repeat(self._track_pos), x))]
         deformation, coupler, resistance, phi, self.x, self.v = fast(
-            x, v, applied, d1, d2, d4, h2, dt, dt / 6.0, lo, hi, self._region_terms[region],
-            self._track_terms, self._rk4_constants)
+            x, v, applied, d1, d2, d4, h2, dt, dt / 6.0, regions, self._track_term,
+            self._rk4_constants)
         self.steps += 1
         self.t = self.steps * dt
         return PlantTruth(t, list(x), list(v), deformation, coupler, resistance, d1, phi,

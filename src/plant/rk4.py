@@ -12,10 +12,11 @@ the results are the same doubles (tests/unit/test_rk4.py holds the two paths equ
 for bit, and tests/unit/test_brakes.py holds the ideal trace to a digest of the plant
 before any of this). Change the arithmetic in `plant.model` and here together.
 
-The track term m g sin θ + 0.004 m D of each carriage comes from `flat` (the region's
-terms) when every position of the stage lies in [lo, hi), the flat region the caller
-expects the train in; otherwise from `track(positions)`, the list code's
-`TrainModel._track_terms`. NaN fails both comparisons, so it takes the list code too.
+The track term m g sin θ + 0.004 m D of carriage i comes from `regions[i]`, the track
+region its position was in at the period's start (`TrainModel._region_params`): its
+fixed term, or the interpolation on its segment, while the stage's position stays in
+that region's [lo, hi); otherwise from `track(x, i)`, the list code's
+`TrainModel._track_term`. NaN fails both comparisons, so it takes the list code too.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from collections.abc import Callable, Sequence
 from functools import cache
 from typing import Any
 
-# rk4(x, v, b, d1, d2, d4, h2, dt, h6, lo, hi, flat, track, P)
+# rk4(x, v, b, d1, d2, d4, h2, dt, h6, regions, track, P)
 #   -> (deformation, coupler, resistance, phi, x_new, v_new)
 Rk4 = Callable[..., tuple[list[float], list[float], list[float], list[float], list[float],
                           list[float]]]
@@ -33,10 +34,13 @@ Rk4 = Callable[..., tuple[list[float], list[float], list[float], list[float], li
 
 def constants(gaps: Sequence[float], stiffness: Sequence[float],
               hardening: Sequence[float], davis: Sequence[tuple[float, float, float]],
-              inv_mass: Sequence[float]) -> tuple[float, ...]:
-    """The `P` argument: the train's constants in the order the generated code unpacks."""
+              inv_mass: Sequence[float], mass_terms: Sequence[tuple[float, float]]
+              ) -> tuple[float, ...]:
+    """The `P` argument: the train's constants in the order the generated code unpacks
+    (`mass_terms`: m g and 0.004 m of each carriage)."""
     return (*gaps, *stiffness, *hardening, *(d[0] for d in davis), *(d[1] for d in davis),
-            *(d[2] for d in davis), *inv_mass)
+            *(d[2] for d in davis), *inv_mass, *(t[0] for t in mass_terms),
+            *(t[1] for t in mass_terms))
 
 
 def source(n: int, disturbed: bool) -> str:
@@ -46,7 +50,7 @@ def source(n: int, disturbed: bool) -> str:
     def names(fmt: str, idx: range) -> str:
         return ", ".join(fmt.format(i) for i in idx) + ","
 
-    out = ["def rk4(x, v, b, d1, d2, d4, h2, dt, h6, lo, hi, flat, track, P, "
+    out = ["def rk4(x, v, b, d1, d2, d4, h2, dt, h6, regions, track, P, "
            "copysign=math.copysign):",
            f"    {names('x{}', cars)} = x",
            f"    {names('v{}', cars)} = v",
@@ -54,7 +58,9 @@ def source(n: int, disturbed: bool) -> str:
            # gaps, κ, ε per coupler; Davis c0, c1, c2 and 1/m per carriage
            f"    {names('g{}', joints)} {names('k{}', joints)} {names('e{}', joints)} "
            f"{names('p{}', cars)} {names('q{}', cars)} {names('w{}', cars)} "
-           f"{names('m{}', cars)} = P"]
+           f"{names('m{}', cars)} {names('n{}', cars)} {names('o{}', cars)} = P",
+           # each carriage's track region: [lo, hi), fixed term, segment
+           "    " + " ".join(f"({names(f'r{{}}_{i}', range(9))})," for i in cars) + " = regions"]
     if disturbed:
         out += [f"    {names('d1_{}', cars)} = d1", f"    {names('d2_{}', cars)} = d2",
                 f"    {names('d4_{}', cars)} = d4"]
@@ -63,11 +69,15 @@ def source(n: int, disturbed: bool) -> str:
         """Lines that set a{s}_i, the accelerations at positions xs.format(i) and
         velocities vs.format(i), with the disturbance names dist.format(i)."""
         pos = [xs.format(i) for i in cars]
-        inside = " and ".join(f"lo <= {p} < hi" for p in pos)
-        out.append(f"    if {inside}:")
-        out.append(f"        {names('T{}', cars)} = flat")
-        out.append("    else:")
-        out.append(f"        {names('T{}', cars)} = track([{', '.join(pos)}])")
+        for i, p in enumerate(pos):
+            # r0..r8: lo, hi, fixed, start, length, grade, Δgrade, curvature, Δcurvature;
+            # out of [lo, hi) (or NaN): TrainModel._track_term finds the region
+            out.append(f"    if r0_{i} <= {p} < r1_{i}:")
+            out.append(f"        T{i} = r2_{i} if r2_{i} is not None else "
+                       f"n{i} * (r5_{i} + (w := ({p} - r3_{i}) / r4_{i}) * r6_{i}) "
+                       f"+ o{i} * (r7_{i} + w * r8_{i})")
+            out.append("    else:")
+            out.append(f"        T{i} = track({p}, {i})")
         first = s == 1  # the truth of the period: keep Δl, Φ, f and φ
         for j in joints:  # Δl = x_j - x_{j+1} - gap; Φ = κ (1 + ε Δl²) Δl
             if first:
