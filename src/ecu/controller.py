@@ -68,6 +68,11 @@ class BrakingCurve:
     def acceleration(self, t: float) -> float:
         return -self.decel if self.v0 - self.decel * t > 0.0 else 0.0
 
+    def at(self, t: float) -> tuple[float, float]:
+        """(velocity(t), acceleration(t)) in one call: the controller needs both."""
+        r = self.v0 - self.decel * t
+        return (0.0 if r < 0.0 else r), (-self.decel if r > 0.0 else 0.0)  # max(r, 0.0)
+
 
 class ControlOutput(NamedTuple):
     """Brake demand and diagnostics of one control period.
@@ -116,8 +121,8 @@ class ConsensusBrakeController:
         self.mass = mass
         self.dt = dt
         self.curve = curve
-        self.gains = gains or ControllerGains()
-        self.switches = switches or TermSwitches()
+        self._gains = gains or ControllerGains()
+        self._switches = switches or TermSwitches()
         self.velocity_neighbours = tuple(velocity_neighbours)
         self.displacement_offsets = dict(displacement_offsets)
         g = self.gains
@@ -125,17 +130,40 @@ class ConsensusBrakeController:
             raise ValueError("the coupler band needs theta1 < 0 < theta2")
         gains_obs = ObserverGains(g.gamma1, g.gamma2, g.kd, g.layer_periods)
         self.observer = SlidingModeObserver(mass, gains_obs, dt)
-        lo, hi = g.theta1 / g.length_unit, g.theta2 / g.length_unit
-        margin = g.barrier_margin * (hi - lo)
-        self._band = (lo, hi, lo + margin, hi - margin)
-        # what `step` reads each period, looked up once (gains, switches and neighbours are
-        # fixed for the controller's life): the neighbours' velocities in the order of
-        # `velocity_neighbours` come out of one C-level itemgetter call
+        # the neighbours' velocities, in the order of `velocity_neighbours`, come out of
+        # one C-level itemgetter call (neighbours are fixed for the controller's life)
         nb = self.velocity_neighbours
         self._velocities = (itemgetter(*nb) if len(nb) > 1
                             else (lambda m, j=nb[0]: (m[j],)) if nb else (lambda m: ()))
         self._offsets = tuple(self.displacement_offsets.items())
-        self._relative = self.switches.consensus or self.switches.potential
+        self._prepare()
+
+    @property
+    def gains(self) -> ControllerGains:
+        return self._gains
+
+    @gains.setter
+    def gains(self, gains: ControllerGains) -> None:
+        self._gains = gains
+        self._prepare()
+
+    @property
+    def switches(self) -> TermSwitches:
+        return self._switches
+
+    @switches.setter
+    def switches(self, switches: TermSwitches) -> None:
+        self._switches = switches
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """What `step` reads of the gains and switches, in one tuple (one lookup a step)."""
+        g, sw = self._gains, self._switches
+        lo, hi = g.theta1 / g.length_unit, g.theta2 / g.length_unit
+        margin = g.barrier_margin * (hi - lo)
+        self._band = (lo, hi, lo + margin, hi - margin)
+        self._law = (g.alpha1, g.alpha2, g.delta, g.k, g.pinning, g.length_unit,
+                     sw.consensus, sw.potential, sw.tracking, sw.compensation)
 
     def step(
         self,
@@ -151,21 +179,22 @@ class ConsensusBrakeController:
         `brake_limited` is the wheel-slide protection's flag for the last period
         (the brake force did not follow the demand); it only affects the observer.
         """
-        g, sw, m = self.gains, self.switches, self.mass
-        v_ref = self.curve.velocity(t)
+        (alpha1, alpha2, delta, k, pinning, unit, consensus, potential, tracking,
+         compensation) = self._law
+        m = self.mass
+        v_ref, a_ref = self.curve.at(t)
         phi_hat = self.observer.correct(x, v, brake_limited)
 
         u1 = u2 = 0.0
         saturated = False
-        if self._relative:
+        if consensus or potential:
             # Σ_j (v - v_j) in neighbour order, summed by sum() as ever (its result, not
             # a rearrangement: (n-1) v - Σ v_j would round differently)
             velocity_sum = sum(map(sub, repeat(v), self._velocities(neighbour_v)))
-            velocity_sum += g.pinning * (v - v_ref)
+            velocity_sum += pinning * (v - v_ref)
             displacement_sum = 0.0
             gradient_sum = 0.0
             lo, hi, lo_in, hi_in = self._band
-            unit = g.length_unit
             for j, offset in self._offsets:
                 xi = x - neighbour_x[j] - offset
                 displacement_sum += xi
@@ -176,18 +205,18 @@ class ConsensusBrakeController:
                 # barrier_gradient(s, lo, hi), written out (same operations, same order)
                 w = (s - lo) * (hi - s)
                 gradient_sum += 2.0 * (2.0 * s - lo - hi) / (w * w)
-            if sw.consensus:
-                u1 = m * (g.alpha1 * velocity_sum + g.alpha2 * displacement_sum)
-            if sw.potential:
-                u2 = m * g.delta * gradient_sum
+            if consensus:
+                u1 = m * (alpha1 * velocity_sum + alpha2 * displacement_sum)
+            if potential:
+                u2 = m * delta * gradient_sum
         u3 = 0.0
-        if sw.tracking:
-            u3 += m * (g.k * (v - v_ref) - self.curve.acceleration(t))
-        if sw.compensation:
+        if tracking:
+            u3 += m * (k * (v - v_ref) - a_ref)
+        if compensation:
             u3 += phi_hat
         u = u1 + u2 + u3
         self.observer.predict(u)
-        return _output((u, u1, u2, u3, phi_hat, v_ref, saturated))
+        return _new(ControlOutput, (u, u1, u2, u3, phi_hat, v_ref, saturated))
 
 
-_output = ControlOutput._make  # tuple.__new__ without the keyword-handling __new__
+_new = tuple.__new__  # ControlOutput._make without its call: a ControlOutput of 7 values
