@@ -11,8 +11,9 @@ step with `RunawayError` holding the trace so far (every row finite): the detect
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from collections.abc import Callable, Iterable, Sequence
+from itertools import chain
+from typing import Protocol
 
 import numpy as np
 
@@ -58,59 +59,56 @@ assert ControlOutput._fields[:5] == ("u", "u1", "u2", "u3", "phi_hat")
 
 
 class _Rows:
-    """The trace's rows, gathered in flat lists and written a block at a time.
+    """The trace's rows, kept a block of steps at a time and written one signal a block.
 
     `Trace.record` costs a numpy row assignment per signal and step (14 a step, a
-    microsecond each at n = 6); here a step extends flat lists and `flush` converts each
-    signal's block with one np.array call. The values are those `record` writes (numpy
-    converts a float, bool or int the same way in both); `flush` writes what is pending,
-    so a run that stops (`RunawayError` holds the trace) keeps every row it made."""
+    microsecond each at n = 6); here a step appends its truth, demand and diagnostics,
+    and `flush` converts each signal's block with one np.fromiter. The values are those
+    `record` writes (numpy converts a float, bool or int the same way in both); `flush`
+    writes what is pending, so a run that stops (`RunawayError` holds the trace) keeps
+    every row it made."""
 
     BLOCK = 256  # steps per flush
 
     def __init__(self, trace: Trace, v_ref: Callable[[float], float], dt: float) -> None:
         self.trace, self.v_ref, self.dt = trace, v_ref, dt
         self.start = 0  # the row of the first pending step
-        self.pending = 0
-        self.t: list[float] = []
-        self.lists: dict[str, list] = {name: [] for name in
-                                       [a for a, _ in _TRUTH_ROWS] + ["slip", "wsp", "u",
-                                                                      *_DIAG_ROWS]}
-        self._zero = [0.0] * trace.n
-
-    def add(self, truth: Any, demand: Sequence[float], diag: Sequence[Sequence[float]]
-            ) -> None:
-        """One step: the plant's truth, the demand held over it and the ECUs' (phi_hat,
-        u1, u2, u3), each a row of n values."""
-        lists = self.lists
-        self.t.append(truth.t)
-        for name, attr in _TRUTH_ROWS:
-            lists[name].extend(getattr(truth, attr))
-        # the ideal plant has no wheel: no slip, no WSP (as Trace.record_truth)
-        lists["slip"].extend(getattr(truth, "slip", self._zero))
-        lists["wsp"].extend(getattr(truth, "wsp", self._zero))
-        lists["u"].extend(demand)
-        for name, row in zip(_DIAG_ROWS, diag, strict=True):
-            lists[name].extend(row)
-        self.pending += 1
-        if self.pending == self.BLOCK:
-            self.flush()
+        self.truths: list = []
+        self.demands: list[Sequence[float]] = []
+        self.diags: list[Sequence[Sequence[float]]] = []  # (phi_hat, u1, u2, u3) rows
 
     def flush(self) -> None:
-        if not self.pending:
+        truths = self.truths
+        if not truths:
             return
         tr, k0 = self.trace, self.start
-        k1 = k0 + self.pending
+        k1 = k0 + len(truths)
         rows = slice(k0, k1)
-        tr.t[rows] = self.t
-        tr.v_ref[rows] = [self.v_ref(k * self.dt) for k in range(k0, k1)]
-        for name, values in self.lists.items():
+
+        def put(name: str, values: Iterable[Sequence[float]]) -> None:
             block = getattr(tr, name)[rows]
-            block[...] = np.array(values, dtype=float).reshape(block.shape)
-            values.clear()
-        self.t.clear()
+            block[...] = np.fromiter(chain.from_iterable(values), float,
+                                     block.size).reshape(block.shape)
+
+        tr.t[rows] = [truth.t for truth in truths]
+        tr.v_ref[rows] = [self.v_ref(k * self.dt) for k in range(k0, k1)]
+        for name, attr in _TRUTH_ROWS:
+            put(name, [getattr(truth, attr) for truth in truths])
+        if any(hasattr(truth, "slip") for truth in truths):  # plant.model.BrakedTruth
+            zero = [0.0] * tr.n
+            put("slip", [getattr(truth, "slip", zero) for truth in truths])
+            put("wsp", [getattr(truth, "wsp", zero) for truth in truths])
+        else:  # the ideal plant has no wheel: no slip, no WSP (as Trace.record_truth)
+            tr.slip[rows] = 0.0
+            tr.wsp[rows] = 0.0
+        put("u", self.demands)
+        for j, name in enumerate(_DIAG_ROWS):
+            put(name, [diag[j] for diag in self.diags])
         tr.length = max(tr.length, k1)
-        self.start, self.pending = k1, 0
+        self.start = k1
+        truths.clear()
+        self.demands.clear()
+        self.diags.clear()
 
 
 def run_reference(
@@ -134,7 +132,8 @@ def run_reference(
     limited = [False] * n
     every = max(steps // 200, 1)
     check = RunawayCheck(scenario, trace).check
-    step, add = model.step, rows.add
+    step, block = model.step, rows.BLOCK
+    truths, demands, diags = rows.truths, rows.demands, rows.diags
     try:
         for k in range(steps):
             t = k * dt
@@ -157,9 +156,13 @@ def run_reference(
                 diag = list(zip(*[link.diag(o.phi_hat, o.u1, o.u2, o.u3) for o in outs],
                                 strict=True))
             truth = step(demand, dt)
-            add(truth, demand, diag)
+            truths.append(truth)
+            demands.append(demand)
+            diags.append(diag)
             limited = truth.limited
             check(t, model.v, model.x, truth.deformation)
+            if len(truths) == block:
+                rows.flush()
             if progress and k % every == 0:
                 progress(k, steps)
     finally:
