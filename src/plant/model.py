@@ -261,6 +261,7 @@ class TrainModel:
             if 0 <= ev.carriage < n:
                 events.setdefault(ev.carriage, []).append(ev)
         self._events = {i: tuple(evs) for i, evs in events.items()}
+        self._regions: dict[tuple[int, ...], list[tuple]] = {}  # plant.rk4's, by region
         # the step written out for this n (plant.rk4); None: the list code below
         self._rk4: rk4.Rk4 | None = rk4.compiled(n, bool(p.disturbances))
         self._rk4_constants = rk4.constants(p.gaps, p.stiffness, p.hardening, p.davis,
@@ -355,20 +356,19 @@ class TrainModel:
                         mu = ev.mu
                 caps[i] = None if mu is None else mu * masses[i] * GRAVITY
         applied, limited = [], []
+        add_applied, add_limited = applied.append, limited.append
         for u, cap in zip(demand, caps, strict=True):
-            if cap is None:
-                applied.append(float(u))
-                limited.append(False)
-                continue
-            # min(max(u, -cap), cap), as the builtins compare (NaN passes through)
             f = float(u)
-            low = -cap
-            if low > f:
-                f = low
-            if cap < f:
-                f = cap
-            applied.append(f)
-            limited.append(f != u)
+            if cap is not None:  # min(max(u, -cap), cap), as the builtins compare
+                low = -cap
+                if low > f:
+                    f = low
+                if cap < f:
+                    f = cap
+                add_limited(f != u)
+            else:
+                add_limited(False)
+            add_applied(f)
         return applied, limited
 
     def truth(self, demand: Sequence[float] | None = None) -> PlantTruth:
@@ -402,9 +402,13 @@ class TrainModel:
             d1, d2, d4 = [0.0] * self.params.n, None, None
         # each carriage's track region at the period's start (plant.rk4 checks that the
         # stages stay in it)
-        params = self._region_params
-        regions = [params[i][r] for i, r in enumerate(map(bisect.bisect_right,
-                                                          repeat(self._track_pos), x))]
+        key = tuple(map(bisect.bisect_right, repeat(self._track_pos), x))
+        regions = self._regions.get(key)
+        if regions is None:
+            if len(self._regions) > 4096:  # a train that wanders over many points
+                self._regions.clear()
+            regions = self._regions[key] = [self._region_params[i][r]
+                                            for i, r in enumerate(key)]
         deformation, coupler, resistance, phi, self.x, self.v = fast(
             x, v, applied, d1, d2, d4, h2, dt, dt / 6.0, regions, self._track_term,
             self._rk4_constants)
