@@ -355,7 +355,8 @@ class TrainModel:
                     if ev.start <= t < ev.start + ev.duration:
                         mu = ev.mu
                 caps[i] = None if mu is None else mu * masses[i] * GRAVITY
-        applied, limited = [], []
+        applied: list[float] = []
+        limited: list[bool] = []
         add_applied, add_limited = applied.append, limited.append
         for u, cap in zip(demand, caps, strict=True):
             f = float(u)
