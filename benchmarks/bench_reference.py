@@ -1,56 +1,80 @@
 """Benchmark: the bus-free reference run and one controller step.
 
-    python benchmarks/bench_reference.py            # case 1, n = 6, 1 ms, 25 s
+    python benchmarks/bench_reference.py                  # case 1: n = 6 (25 s), n = 64 (5 s)
+    python benchmarks/bench_reference.py --carriages 6    # n = 6 only
+    python benchmarks/bench_reference.py --end 5          # 5 simulated seconds each
 
-Reported in docs/performance.md. Target: the 25 s reference run in at most 5 s on
-the project's 2-core machines; one controller step well under 50 µs.
+Reported in docs/performance.md. Targets (issue 15): the 25 s reference of case 1 (n = 6,
+dt = 1 ms) in at most 1 s; n = 64 at least 3x real time; one controller step well under
+50 µs. Times are process time (the CPU this process used: what the code costs, less
+sensitive than wall time to the other jobs on a shared machine), best of --repeats.
+For n > 12, α1 is cut to 0.9 (2/dt - k)/(n + 1): Table 2's α1 = 120 diverges at 1 ms
+for n = 16 already, since (α1 (n + a_0) + k) dt > 2 (docs/paper-notes.md), and α1 = 45
+still does at n = 64.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
+from dataclasses import replace
 
 from hil.harness.reference import run_reference
-from hil.scenario import load_scenario
+from hil.scenario import Scenario, load_scenario
+
+
+def scenario_for(case: str, n: int, end: float | None) -> Scenario:
+    s = load_scenario(case)
+    if n != s.n:
+        s = s.with_carriages(n)
+    if n > 12:
+        alpha1 = 0.9 * (2 / s.dt - s.gains.k) / (n + 1)  # within the discrete-time bound
+        s = replace(s, gains=replace(s.gains, alpha1=alpha1))
+    return s.with_end(end) if end else s
 
 
 def bench_controller_step(repeats: int = 20000) -> float:
-    """µs per `ConsensusBrakeController.step` of carriage 2 (two coupled neighbours)."""
+    """µs (process time) per `ConsensusBrakeController.step` of carriage 2 of case 1."""
     scenario = load_scenario("case1")
     ctrl = scenario.build_controller(1)
-    vs = {i: v for i, v in enumerate(scenario.v0)}
-    xs = {i: x for i, x in enumerate(scenario.x0)}
-    t0 = time.perf_counter()
+    vs = dict(enumerate(scenario.v0))
+    xs = dict(enumerate(scenario.x0))
+    t0 = time.process_time()
     for k in range(repeats):
         ctrl.step(k * 1e-3, xs[1], vs[1], vs, xs)
-    return (time.perf_counter() - t0) / repeats * 1e6
+    return (time.process_time() - t0) / repeats * 1e6
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default="case1")
+    parser.add_argument("--carriages", type=int, nargs="*", default=[6, 64])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--end", type=float, default=None, help="simulated seconds")
+    parser.add_argument("--end", type=float, default=None,
+                        help="simulated seconds (default: the case's 25 s at n = 6, 5 s "
+                             "for longer trains)")
     args = parser.parse_args()
-    scenario = load_scenario(args.case)
-    if args.end:
-        scenario = scenario.with_end(args.end)
-    print(f"machine: {platform.processor() or platform.machine()}, python "
-          f"{platform.python_version()}")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cpus, "
+          f"{platform.python_implementation()} {platform.python_version()}, load "
+          f"{' '.join(f'{a:.2f}' for a in os.getloadavg())}")
     step_us = min(bench_controller_step() for _ in range(3))
     print(f"controller step (carriage 2 of 6): {step_us:.2f} µs")
-    times = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        run_reference(scenario)
-        times.append(time.perf_counter() - t0)
-    sim = scenario.end
-    print(f"reference {args.case}: n = {scenario.n}, dt = {scenario.dt * 1e3:g} ms, "
-          f"{sim:g} s simulated: best {min(times):.2f} s, median "
-          f"{statistics.median(times):.2f} s wall ({sim / min(times):.1f}x real time)")
+    for n in args.carriages:
+        scenario = scenario_for(args.case, n, args.end or (None if n <= 12 else 5.0))
+        run_reference(scenario.with_end(0.01))  # the first run pays for imports and setup
+        cpu, wall = [], []
+        for _ in range(args.repeats):
+            t0, w0 = time.process_time(), time.perf_counter()
+            run_reference(scenario)
+            cpu.append(time.process_time() - t0)
+            wall.append(time.perf_counter() - w0)
+        sim = scenario.end
+        print(f"reference {args.case}: n = {n}, dt = {scenario.dt * 1e3:g} ms, {sim:g} s "
+              f"simulated: best {min(cpu):.2f} s, median {statistics.median(cpu):.2f} s "
+              f"process time ({sim / min(cpu):.1f}x real time); best wall {min(wall):.2f} s")
 
 
 if __name__ == "__main__":
