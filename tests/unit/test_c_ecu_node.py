@@ -84,16 +84,19 @@ class Pair:
     mode: Mode = Mode.LOCKSTEP
     config: str | None = None
     python: bool = True
+    lockstep_timeout: float = 0.0  # lockstep: compute without a missing neighbour after it
     now: float = 0.0
     c_out: list[tuple[int, bytes]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         scenario = load_scenario("case1")
         controller = scenario.build_controller(K - 1)
-        text = self.config if self.config is not None else c_ecu.config_text(controller, K)
+        text = self.config if self.config is not None else c_ecu.config_text(
+            controller, K, lockstep_neighbour_timeout=self.lockstep_timeout)
         self.c = binding.CNode(self.lib, text, K, self.now)
         self.net = _Network(self.codec.clone())
-        timeout = 0.5 * DT if self.mode is Mode.REALTIME else None
+        timeout = (0.5 * DT if self.mode is Mode.REALTIME
+                   else (self.lockstep_timeout or None))
         # the plausibility check off: the synthetic plant's positions do not follow v·T
         self.py = EcuNode(K, N, DT, scenario.build_controller(K - 1), self.net,
                           neighbour_timeout=timeout, clock=lambda: self.now,
@@ -370,6 +373,28 @@ def test_lockstep_waits_for_a_missing_neighbour_and_computes_when_it_comes(lib, 
     commands = _commands(pair.c_out, codec)
     assert [c["Cycle"] for c in commands] == [0, 1]
     assert commands[1]["Status"] == CommandStatus.OK
+    pair.assert_same_frames()
+
+
+def test_lockstep_over_an_os_bus_computes_without_a_lost_neighbour_after_its_timeout(
+        lib, codec) -> None:
+    """`hil ecu` in lockstep does not wait for ever for a lost neighbour frame: after
+    EcuNode.LOCKSTEP_NEIGHBOUR_TIMEOUT_S it computes DEGRADED (extrapolated), and the C
+    program, as the launcher configures it, does the same at the same instant."""
+    timeout = EcuNode.LOCKSTEP_NEIGHBOUR_TIMEOUT_S
+    pair, plant = Pair(lib, codec, lockstep_timeout=timeout), Plant(codec, seed=5)
+    _start(pair, plant)
+    _cycle(pair, plant, 0)
+    _cycle(pair, plant, 1, skip=(6,))
+    pair.advance(0.9 * timeout)
+    assert len(_commands(pair.c_out, codec)) == 1
+    pair.advance(0.2 * timeout)
+    commands = _commands(pair.c_out, codec)
+    assert [(c["Cycle"], c["Status"]) for c in commands] == [
+        (0, CommandStatus.OK), (1, CommandStatus.DEGRADED)]
+    _cycle(pair, plant, 2)
+    assert _commands(pair.c_out, codec)[-1]["Status"] == CommandStatus.OK
+    assert pair.c.cycles("degraded") == 1 == pair.py.cycles_degraded
     pair.assert_same_frames()
 
 

@@ -71,12 +71,15 @@ def _number(value: float) -> str:
 
 
 def config_text(controller: ConsensusBrakeController, k: int, *,
-                diagnostics: bool = True) -> str:
+                diagnostics: bool = True, lockstep_neighbour_timeout: float = 0.0) -> str:
     """The C ECU configuration of carriage k (1-based) that `controller` embodies.
 
     Every parameter is written, so the C ECU uses the doubles of the Python controller
     bit for bit (PLANT_RunInfo carries them as float32) and checks them against the
-    plant's announcement.
+    plant's announcement. `lockstep_neighbour_timeout`: in lockstep, how long after its
+    sensor frame the node computes without a missing neighbour; 0 (in-process: the
+    harness forces the cycle when nothing moves), or the OS-level driver's
+    `EcuNode.LOCKSTEP_NEIGHBOUR_TIMEOUT_S`, as the launcher writes it.
     """
     i = k - 1
     if controller.index != i:
@@ -100,4 +103,5 @@ def config_text(controller: ConsensusBrakeController, k: int, *,
     for field in fields(controller.switches):
         lines.append(f"{field.name} = {str(getattr(controller.switches, field.name)).lower()}")
     lines.append(f"diagnostics = {str(diagnostics).lower()}")
+    lines.append(f"lockstep_neighbour_timeout = {_number(lockstep_neighbour_timeout)}")
     return "\n".join(lines) + "\n"

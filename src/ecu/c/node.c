@@ -631,8 +631,12 @@ static void on_sensor(rb_node *node, const kinematics *kin, long cycle, double n
     if (pack_state(node->k, data, kin) == 0) { /* the raw fields, unchanged */
         send(node, node->id_state, &node->tx_state, data);
     }
-    node->deadline = node->mode == MODE_REALTIME
-        ? now + NEIGHBOUR_TIMEOUT_PERIODS * node->dt : NEVER;
+    if (node->mode == MODE_REALTIME) {
+        node->deadline = now + NEIGHBOUR_TIMEOUT_PERIODS * node->dt;
+    } else { /* lockstep on an OS-level bus: a lost neighbour frame is not waited for */
+        double wait = node->params.lockstep_neighbour_timeout;
+        node->deadline = wait > 0.0 ? now + wait : NEVER;
+    }
     try_compute(node, false);
 }
 

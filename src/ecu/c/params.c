@@ -37,6 +37,8 @@ static const struct key KEYS[] = {
     { "diagnostics", KIND_BOOL, offsetof(rb_params, diagnostics) },
     { "idle_timeout", KIND_DOUBLE, offsetof(rb_params, idle_timeout) },
     { "startup_timeout", KIND_DOUBLE, offsetof(rb_params, startup_timeout) },
+    { "lockstep_neighbour_timeout", KIND_DOUBLE,
+      offsetof(rb_params, lockstep_neighbour_timeout) },
 };
 
 void rb_params_default(rb_params *p)
@@ -57,6 +59,7 @@ void rb_params_default(rb_params *p)
     p->diagnostics = true;
     p->idle_timeout = 30.0;
     p->startup_timeout = 120.0;
+    p->lockstep_neighbour_timeout = 1.0; /* as `hil ecu` (EcuNode.LOCKSTEP_NEIGHBOUR_TIMEOUT_S) */
 }
 
 int rb_params_set(rb_params *p, const char *key, const char *value, char *error,

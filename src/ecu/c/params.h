@@ -31,6 +31,9 @@ typedef struct rb_params {
     bool diagnostics;         /* send ECU_Diag_k */
     double idle_timeout;      /* s without any frame during the run before giving up */
     double startup_timeout;   /* s without any frame while starting before giving up */
+    double lockstep_neighbour_timeout; /* LOCKSTEP: s after the own sensor frame before
+                                        * computing without a missing neighbour (0: wait;
+                                        * an in-process harness forces the cycle when idle) */
 } rb_params;
 
 /* Defaults: everything the bus announces left to it, gains of ControllerGains. */

@@ -17,6 +17,7 @@ from pathlib import Path
 from bus.factory import BusSpec, parse_bus_spec
 from ecu.c import config_text
 from ecu.controller import ConsensusBrakeController
+from ecu.node import EcuNode
 from hil.scenario import Scenario, ScenarioError
 
 
@@ -86,7 +87,9 @@ def c_ecu_node(k: int, scenario: Scenario, bus: str | BusSpec, out: Path, progra
         raise ScenarioError(scenario.source, "controller.law",
                             "the C ECU implements the paper's law only (law = \"paper\")")
     config = out / f"c-ecu{k}.conf"
-    config.write_text(config_text(controller, k, diagnostics=diagnostics), encoding="ascii")
+    config.write_text(config_text(  # lockstep over the OS bus: as `hil ecu`'s Python node
+        controller, k, diagnostics=diagnostics,
+        lockstep_neighbour_timeout=EcuNode.LOCKSTEP_NEIGHBOUR_TIMEOUT_S), encoding="ascii")
     channel = (bus if isinstance(bus, BusSpec) else parse_bus_spec(bus)).channel
     return ProgramNode([str(program), str(k), "--bus", str(channel), "--config", str(config),
                         "--stats", str(out / f"c-ecu{k}.json"), "--quiet"], f"hil-c-ecu{k}")
