@@ -14,8 +14,8 @@ the wall clock; the run is single-threaded, so on a quiet machine the two agree.
 
 Reported in docs/performance.md. Targets (issues 9 and 15): case 1 at n = 6 on the
 default bus at least 5x real time with the diagnostic frames and 10x without. n > 12
-uses α1 = 45 instead of 120: with Table 2's α1 the 1 ms loop is unstable for n = 16,
-since (α1 (n + a_0) + k) dt > 2 (docs/paper-notes.md).
+uses α1 = 0.9 (2/dt - k)/(n + 1) instead of 120: with Table 2's α1 the 1 ms loop is
+unstable for n = 16, since (α1 (n + a_0) + k) dt > 2 (docs/paper-notes.md).
 """
 
 from __future__ import annotations
@@ -39,8 +39,9 @@ def scenario_for(n: int, seconds: float):
     s = load_scenario("case1").with_end(seconds)
     if n != 6:
         s = s.with_carriages(n)
-    if n > 12:
-        s = replace(s, gains=replace(s.gains, alpha1=45.0))
+    if n > 12:  # Table 2's α1 diverges at 1 ms from n = 16 on: 90 % of the bound
+        alpha1 = 0.9 * (2 / s.dt - s.gains.k) / (n + 1)
+        s = replace(s, gains=replace(s.gains, alpha1=min(alpha1, s.gains.alpha1)))
     return s
 
 

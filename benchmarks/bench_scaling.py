@@ -3,7 +3,8 @@
     python benchmarks/bench_scaling.py                       # n = 2..64, writes the plot
     python benchmarks/bench_scaling.py --carriages 4 8 16 --plot /tmp/scaling.png
 
-For each n and harness it runs case 1 (n > 12 with α1 = 45, stable at 1 ms) for a short
+For each n and harness it runs case 1 (n > 12 with α1 at 90 % of the discrete-time
+bound, docs/paper-notes.md) for a short
 and a long stretch and takes the difference of CPU time over the difference of cycles:
 the steady-state cost of a cycle, without the start-up (building n ECUs, their streams,
 the codec) that a run pays once. Harnesses: the bus-free reference, and the default bus
@@ -37,8 +38,9 @@ def scenario_for(n: int, seconds: float):
     s = load_scenario("case1").with_end(seconds)
     if n != 6:
         s = s.with_carriages(n)
-    if n > 12:
-        s = replace(s, gains=replace(s.gains, alpha1=45.0))
+    if n > 12:  # Table 2's α1 diverges at 1 ms from n = 16 on: 90 % of the bound
+        alpha1 = 0.9 * (2 / s.dt - s.gains.k) / (n + 1)
+        s = replace(s, gains=replace(s.gains, alpha1=min(alpha1, s.gains.alpha1)))
     return s
 
 
@@ -83,6 +85,7 @@ def plot(results: dict[str, dict[int, float]], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for kind, costs in results.items():
@@ -96,7 +99,10 @@ def plot(results: dict[str, dict[int, float]], path: Path) -> None:
         ax.loglog(ns, [c0 * (n / n0) ** 2 for n in ns], "k--", lw=0.8, label="∝ n² (guide)")
         ax.loglog(ns, [c0 * (n / n0) for n in ns], "k:", lw=0.8, label="∝ n (guide)")
     ax.axhline(1.0, color="grey", lw=0.8)
-    ax.text(ns[0], 1.05, "1 ms: real time at dt = 1 ms", color="grey", fontsize=8)
+    ax.text(ns[-1], 1.08, "real time (1 ms per cycle)", color="grey", fontsize=8,
+            ha="right")
+    ax.set_xticks(ns, [str(n) for n in ns])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("carriages n")
     ax.set_ylabel("CPU per control cycle (ms)")
     ax.set_title("Cost of one 1 ms cycle of case 1 against train length")
@@ -113,7 +119,7 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--carriages", type=int, nargs="*",
                         default=[2, 4, 6, 8, 12, 16, 24, 32, 48, 64])
-    parser.add_argument("--cycles", type=int, nargs=2, default=[20, 120],
+    parser.add_argument("--cycles", type=int, nargs=2, default=[30, 230],
                         metavar=("SHORT", "LONG"), help="cycles of the two runs")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--plot", type=Path, default=DEFAULT_PLOT)
