@@ -54,7 +54,7 @@ from bus.e2e import (
     data_id_state,
 )
 from bus.errors import DecodeError
-from bus.layout import DiagIndex, InfoPage, RunState
+from bus.layout import DiagIndex, RunState
 from bus.layout import unwrap_cycle as unwrap
 from bus.secoc import SECURED_LENGTH
 from hil.analysis.reader import FD, CaptureFrames
@@ -73,6 +73,7 @@ from hil.analysis.rebuild import (
     STATUS_UNKNOWN_ID,
     Decoded,
     kinds_of,
+    record_run_info,
 )
 
 Progress = Callable[[int, int], None]
@@ -326,18 +327,9 @@ def decode_frames_bulk(frames: CaptureFrames, codec: Codec, n: int,
 def _run_info(out: Decoded, single: list[tuple[int, int, dict]], fresh: np.ndarray,
               page: np.ndarray) -> None:
     """Run parameters from the PLANT_RunInfo frames (decoded one by one), in file order."""
-    info_names = {int(p): layout.INFO_SIGNALS[p][0] for p in InfoPage}
     for i, frame_kind, v in single:
-        if frame_kind != KIND_INFO or not fresh[i]:
-            continue
-        info_page = v["InfoPage"]
-        page[i] = info_page
-        key = (info_page, v["Index"])
-        value = v[info_names[info_page]]
-        old = out.run_info.get(key)
-        if old is not None and old != value:
-            out.run_info_changes += 1
-        out.run_info[key] = value
+        if frame_kind == KIND_INFO and fresh[i]:
+            page[i] = record_run_info(out, v)
 
 
 def _merged(blocks: list[dict[str, np.ndarray]], kind: int) -> dict[str, np.ndarray]:

@@ -102,6 +102,22 @@ class Decoded:
     diags: list[tuple[int, int, int, float]] | np.ndarray = field(default_factory=list)
 
 
+_INFO_NAMES = {int(p): layout.INFO_SIGNALS[p][0] for p in InfoPage}
+
+
+def record_run_info(out: Decoded, values: dict) -> int:
+    """Keep one PLANT_RunInfo page's value in `out.run_info` (counting a value that
+    changes); returns its InfoPage."""
+    info_page = values["InfoPage"]
+    key = (info_page, values["Index"])
+    value = values[_INFO_NAMES[info_page]]
+    old = out.run_info.get(key)
+    if old is not None and old != value:
+        out.run_info_changes += 1
+    out.run_info[key] = value
+    return int(info_page)
+
+
 def decode_frames(frames: CaptureFrames, codec: Codec, n: int,
                   progress: Progress | None = None) -> Decoded:
     """The one decoding pass over every frame (see the module docstring)."""
@@ -118,7 +134,6 @@ def decode_frames(frames: CaptureFrames, codec: Codec, n: int,
     wrong_crc, repeated = E2EStatus.WRONG_CRC, E2EStatus.REPEATED
     running = int(RunState.RUNNING)
     diag_names = [layout.DIAG_SIGNALS[DiagIndex(i)] for i in range(len(DiagIndex))]
-    info_names = {int(p): layout.INFO_SIGNALS[p][0] for p in InfoPage}
     sensors: list[tuple[int, int, float, float, int, float]] = []
     states: list[tuple[int, int, float, float, int]] = []
     commands: list[tuple[int, int, float, int, float]] = []
@@ -176,14 +191,7 @@ def decode_frames(frames: CaptureFrames, codec: Codec, n: int,
             cycle = unwrap(v["Cycle"], SENSOR_CYCLE_BITS, near if near is not None else 0)
             states.append((cycle, k, v["Velocity"], v["Position"], v["AdhesionLimited"]))
         elif kind == KIND_INFO:
-            info_page = v["InfoPage"]
-            page[i] = info_page
-            key = (info_page, v["Index"])
-            value = v[info_names[info_page]]
-            old = out.run_info.get(key)
-            if old is not None and old != value:
-                out.run_info_changes += 1
-            out.run_info[key] = value
+            page[i] = record_run_info(out, v)
         elif kind == KIND_CONTROL:
             out.controls.append({"t": stamps[i], **v})
             if v["RunState"] == running:
