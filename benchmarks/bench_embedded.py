@@ -27,23 +27,12 @@ import platform
 import pstats
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
+
+from trains import train_scenario  # benchmarks/trains.py: the n-carriage scenario
 
 from hil.harness.embedded import run_embedded
 from hil.harness.timed import run_timed
-from hil.scenario import load_scenario
-
-
-def scenario_for(n: int, seconds: float):
-    s = load_scenario("case1").with_end(seconds)
-    if n != 6:
-        s = s.with_carriages(n)
-    if n > 12:  # Table 2's α1 diverges at 1 ms from n = 16 on: 90 % of the bound
-        alpha1 = 0.9 * (2 / s.dt - s.gains.k) / (n + 1)
-        s = replace(s, gains=replace(s.gains, alpha1=min(alpha1, s.gains.alpha1)))
-    return s
-
 
 HARNESSES = {"timed": run_timed, "virtual": run_embedded}
 
@@ -51,7 +40,7 @@ HARNESSES = {"timed": run_timed, "virtual": run_embedded}
 def measure(harness: str, n: int, seconds: float, diagnostics: bool, repeats: int,
             work: Path) -> tuple[float, int, int]:
     """Best CPU seconds of `repeats` runs, frames, cycles."""
-    s = scenario_for(n, seconds)
+    s = train_scenario(n, seconds)
     HARNESSES[harness](s.with_end(0.01), None, diagnostics=diagnostics)  # compile the codec
     best = float("inf")
     frames = 0
@@ -81,7 +70,7 @@ def main() -> None:
           f"load average {os.getloadavg()[0]:.2f}")
     harnesses = ["timed", "virtual"] if args.harness == "both" else [args.harness]
     if args.profile:
-        s = scenario_for(6, min(args.seconds, 2.0))
+        s = train_scenario(6, min(args.seconds, 2.0))
         prof = cProfile.Profile()
         prof.enable()
         HARNESSES[harnesses[0]](s, None)

@@ -20,20 +20,11 @@ import os
 import platform
 import statistics
 import time
-from dataclasses import replace
+
+from trains import train_scenario  # benchmarks/trains.py: the n-carriage scenario
 
 from hil.harness.reference import run_reference
-from hil.scenario import Scenario, load_scenario
-
-
-def scenario_for(case: str, n: int, end: float | None) -> Scenario:
-    s = load_scenario(case)
-    if n != s.n:
-        s = s.with_carriages(n)
-    if n > 12:
-        alpha1 = 0.9 * (2 / s.dt - s.gains.k) / (n + 1)  # within the discrete-time bound
-        s = replace(s, gains=replace(s.gains, alpha1=alpha1))
-    return s.with_end(end) if end else s
+from hil.scenario import load_scenario
 
 
 def bench_controller_step(repeats: int = 20000) -> float:
@@ -63,7 +54,7 @@ def main() -> None:
     step_us = min(bench_controller_step() for _ in range(3))
     print(f"controller step (carriage 2 of 6): {step_us:.2f} µs")
     for n in args.carriages:
-        scenario = scenario_for(args.case, n, args.end or (None if n <= 12 else 5.0))
+        scenario = train_scenario(n, args.end or (None if n <= 12 else 5.0), args.case)
         run_reference(scenario.with_end(0.01))  # the first run pays for imports and setup
         cpu, wall = [], []
         for _ in range(args.repeats):

@@ -24,24 +24,14 @@ import math
 import os
 import platform
 import time
-from dataclasses import replace
 from pathlib import Path
+
+from trains import train_scenario  # benchmarks/trains.py: the n-carriage scenario
 
 from hil.harness.reference import run_reference
 from hil.harness.timed import run_timed
-from hil.scenario import load_scenario
 
 DEFAULT_PLOT = Path(__file__).resolve().parents[1] / "docs" / "figures" / "cycle-cost-vs-n.png"
-
-
-def scenario_for(n: int, seconds: float):
-    s = load_scenario("case1").with_end(seconds)
-    if n != 6:
-        s = s.with_carriages(n)
-    if n > 12:  # Table 2's α1 diverges at 1 ms from n = 16 on: 90 % of the bound
-        alpha1 = 0.9 * (2 / s.dt - s.gains.k) / (n + 1)
-        s = replace(s, gains=replace(s.gains, alpha1=min(alpha1, s.gains.alpha1)))
-    return s
 
 
 def cpu_of(run, scenario) -> float:
@@ -64,7 +54,7 @@ RUNS = {
 def cycle_cost(kind: str, n: int, short: int, long: int, repeats: int) -> float:
     """Steady-state CPU seconds per cycle: best of `repeats` (long - short) differences."""
     run = RUNS[kind]
-    a, b = scenario_for(n, short * 1e-3), scenario_for(n, long * 1e-3)
+    a, b = train_scenario(n, short * 1e-3), train_scenario(n, long * 1e-3)
     cpu_of(run, a)  # warm-up: this n's codec is compiled once per process
     best = float("inf")
     for _ in range(repeats):
