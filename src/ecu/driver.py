@@ -15,23 +15,20 @@ import time
 
 import can
 
-from bus import layout
 from bus.layout import NodeState
 from ecu.errors import EcuFault
 from ecu.node import EcuNode
 
-ANNOUNCE_PERIOD = layout.ANNOUNCE_PERIOD_S  # READY heartbeat from STARTING until RUNNING
-
 
 class _Watch:
-    """What both drivers do between frames: heartbeat, silence check, ECU deadline."""
+    """What both drivers do between frames: silence check, the ECU's deadline (its READY
+    heartbeat among them)."""
 
     def __init__(self, node: EcuNode, idle_timeout: float, startup_timeout: float) -> None:
         self.node = node
         self.idle_timeout = idle_timeout
         self.startup_timeout = startup_timeout
         self.last_heard = time.monotonic()
-        self.next_announce = 0.0
 
     def heard(self) -> None:
         self.last_heard = time.monotonic()
@@ -40,16 +37,11 @@ class _Watch:
         """Send a due heartbeat, fail on silence; return how long to wait for a frame."""
         node, now = self.node, time.monotonic()
         waiting = node.state in (NodeState.BOOT, NodeState.READY)
-        if node.state is NodeState.READY and now >= self.next_announce:
-            node.announce()
-            self.next_announce = now + ANNOUNCE_PERIOD
         limit = self.startup_timeout if waiting else self.idle_timeout
         if now - self.last_heard >= limit:
             raise EcuFault(f"ECU{node.k}: no frame from PLANT for {limit:g} s"
                            + (" (start-up)" if waiting else ""))
         timeout = min(longest, self.last_heard + limit - now)
-        if node.state is NodeState.READY:
-            timeout = min(timeout, self.next_announce - now)
         if node.deadline is not None:
             timeout = min(timeout, node.deadline - time.perf_counter())
         return max(timeout, 0.0)

@@ -178,6 +178,7 @@ class EcuNode:
         self._expected = 0  # cycle we expect next, to unwrap the 7-bit field
         self._neighbour_deadline: float | None = None
         self._sensor_deadline: float | None = None
+        self._announce_at: float | None = None  # READY: when the heartbeat is due again
         self.deadline: float | None = None  # when `on_deadline` is due
 
     # -- injected node faults (hil.faults) -----------------------------------------------
@@ -217,7 +218,8 @@ class EcuNode:
 
     # -- start-up and stop ---------------------------------------------------------------
     def announce(self) -> None:
-        """Send the heartbeat (drivers call it every 100 ms until the run starts)."""
+        """Send the heartbeat: on every state change, and every ANNOUNCE_PERIOD_S while
+        READY (a deadline of the node's own, so every driver and harness repeats it)."""
         self._send(self._status_name, {
             "NodeState": int(self.state), "Carriage": self.k,
             "ProtocolVersion": layout.PROTOCOL_VERSION,
@@ -228,6 +230,8 @@ class EcuNode:
         self.state = NodeState.FAULT
         self.finished = True
         self.announce()
+        self._announce_at = None
+        self._set_deadline()
 
     def _on_control(self, decoded: Decoded, msg: can.Message) -> None:
         if self.crashed or self.finished or not self._control.check(decoded, msg):
@@ -249,10 +253,14 @@ class EcuNode:
         if run_state is RunState.STARTING and self.state is NodeState.BOOT:
             self.state = NodeState.READY
             self.announce()
+            self._announce_at = self.clock() + layout.ANNOUNCE_PERIOD_S
+            self._set_deadline()
         elif run_state is RunState.RUNNING and self.run_state is not RunState.RUNNING:
             self.state = NodeState.RUNNING  # from READY, or from BOOT after a restart
             self._expected = values["Cycle"]
             self.announce()
+            self._announce_at = None
+            self._set_deadline()
         elif run_state is RunState.STOPPED:
             self.finished = True
         elif run_state is RunState.ABORTED:
@@ -260,6 +268,7 @@ class EcuNode:
             self.finished = True
         if self.finished:
             self.deadline = self._neighbour_deadline = self._sensor_deadline = None
+            self._announce_at = None
         self.run_state = run_state
 
     # -- the cycle -----------------------------------------------------------------------
@@ -355,13 +364,17 @@ class EcuNode:
         self._compute(self._own, bool(waiting))
 
     def _set_deadline(self) -> None:
-        times = [t for t in (self._neighbour_deadline, self._sensor_deadline) if t is not None]
+        times = [t for t in (self._neighbour_deadline, self._sensor_deadline,
+                             self._announce_at) if t is not None]
         self.deadline = min(times) if times and not self.crashed else None
 
     def on_deadline(self) -> None:
-        """The driver's call when `deadline` has passed: compute with what is in, or count
-        the sensor frame missing."""
+        """The driver's call when `deadline` has passed: repeat the READY heartbeat,
+        compute with what is in, or count the sensor frame missing."""
         now = self.clock()
+        if self._announce_at is not None and now >= self._announce_at:
+            self.announce()
+            self._announce_at = now + layout.ANNOUNCE_PERIOD_S
         if self._neighbour_deadline is not None and now >= self._neighbour_deadline:
             self._neighbour_deadline = None
             self._try_compute(force=True)

@@ -455,13 +455,14 @@ def test_from_run_info_alone_ready_only_once_the_parameters_are_in(lib, codec) -
 
 
 def test_heartbeats_every_100_ms_while_ready_and_silence_ends_the_node(lib, codec) -> None:
-    pair, plant = Pair(lib, codec, python=False), Plant(codec)
+    pair, plant = Pair(lib, codec), Plant(codec)
     for frame in plant.control(RunState.STARTING):
         pair.feed(*frame)
     for _ in range(11):
         pair.advance(0.05)  # to 0.55 s
     beats = [d for i, d in pair.c_out if i == layout.status_id(K)]
     assert len(beats) == 1 + 5  # the answer to STARTING, then one per 100 ms
+    assert beats == [d for i, d in pair.net.out if i == layout.status_id(K)]  # as Python's
     assert not pair.c.finished
     pair.advance(120.0)
     assert pair.c.finished and pair.c.exit_code == 1

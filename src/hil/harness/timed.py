@@ -29,7 +29,7 @@ import can
 from bus import layout
 from bus.capture import open_capture
 from bus.codec import Codec
-from bus.layout import Mode, NodeState
+from bus.layout import Mode
 from bus.network import Network
 from bus.secoc import KeyRing, SecOc
 from bus.simcan import BusOffError, Medium, SimCanBus, StateChange, TxBufferFull
@@ -266,27 +266,6 @@ def run_timed(
         polled = list(zip(networks, [plant_bus, *(buses[layout.ecu_node(k)]
                                                   for k in range(1, n + 1))], strict=True))
 
-        heartbeats: dict[int, float] = {}  # k -> when a READY ECU announces itself again
-
-        def heartbeat() -> int:
-            """READY until RUNNING: the ECU repeats its heartbeat every ANNOUNCE_PERIOD_S,
-            as the process driver does, so a READY that bus errors destroyed is sent again."""
-            sent = 0
-            for ecu in ecus:
-                if not isinstance(ecu, EcuNode):
-                    continue  # the C node keeps its own heartbeat (rb_node_tick)
-                if ecu.state is not NodeState.READY or ecu.crashed:
-                    heartbeats.pop(ecu.k, None)
-                    continue
-                due = heartbeats.get(ecu.k)
-                if due is None:  # it announced itself when it became READY
-                    heartbeats[ecu.k] = medium.now + layout.ANNOUNCE_PERIOD_S
-                elif medium.now >= due:
-                    ecu.announce()
-                    heartbeats[ecu.k] = medium.now + layout.ANNOUNCE_PERIOD_S
-                    sent += 1
-            return sent
-
         def dispatch() -> int:
             moved = injector.fire(medium.now) if injector is not None else 0
             for net, bus in polled:
@@ -298,16 +277,12 @@ def run_timed(
                     moved += 1
                 if ecu.fault:
                     raise EcuFault(ecu.fault)
-            if plant.cycle < 0:  # start-up
-                moved += heartbeat()
             return moved
 
         def next_time() -> float | None:
             times = [t for t in (medium.next_event_time(),
                                  injector.next_time() if injector is not None else None,
-                                 *(e.deadline for e in ecus),
-                                 *(heartbeats.values() if plant.cycle < 0 else ()))
-                     if t is not None]
+                                 *(e.deadline for e in ecus)) if t is not None]
             return min(times) if times else None
 
         def advance(target: float, *, return_on_activity: bool) -> None:
