@@ -482,3 +482,10 @@ def test_aborted_exits_3_and_invalid_control_frames_are_counted(lib, codec) -> N
     for frame in plant.control(RunState.ABORTED):
         pair.feed(*frame)
     assert pair.c.finished and pair.c.exit_code == 3 and "aborted" in pair.c.reason
+
+
+def test_a_negative_lockstep_neighbour_timeout_is_refused_with_its_name(lib) -> None:
+    controller = load_scenario("case1").build_controller(K - 1)
+    text = c_ecu.config_text(controller, K, lockstep_neighbour_timeout=-1.0)
+    with pytest.raises(c_ecu.CEcuError, match="lockstep_neighbour_timeout -1 is negative"):
+        binding.CNode(lib, text, K, 0.0)

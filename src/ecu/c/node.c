@@ -679,6 +679,11 @@ int rb_node_init(rb_node *node, const rb_params *params, double now, char *error
         snprintf(error, error_size, "dt %g is not positive", node->dt);
         return -1;
     }
+    if (!(params->lockstep_neighbour_timeout >= 0.0)) {
+        snprintf(error, error_size, "lockstep_neighbour_timeout %g is negative (0: wait)",
+                 params->lockstep_neighbour_timeout);
+        return -1;
+    }
     node->node_state = NODE_BOOT;
     node->run_state = -1;
     node->mode = 0;
