@@ -181,10 +181,19 @@ def test_realtime_over_vcan_completes_and_accounts_every_cycle(vcan_host, vcan_w
 
     The guest is ~10x slower than the host, so the cycle is 50 ms and the gains are those
     the discrete loop tolerates there (paper-notes); timing figures come from elsewhere.
+    On a loaded CI host the guest misses most deadlines, so the plant applies every command
+    a cycle late: the gains are also gentle enough for that (no displacement stiffness to
+    ring, no φ̂ compensation to chase the held command). Case 1's own gains ran away there at
+    0.35 s (CI, 2026-12-18); these stay within 16 cm with every command 60 ms late
+    (`--mode realtime` embedded, `--fault delay:ECU_State_k,delay=0.06` for every k).
     """
     text = (REPO / "src" / "hil" / "scenario" / "builtin" / "case1.toml").read_text()
-    text = text.replace("dt = 0.001 ", "dt = 0.05  ").replace("alpha1 = 120.0", "alpha1 = 2.0")
-    text = text.replace("k = 36.0", "k = 2.0") + "\n[controller.terms]\npotential = false\n"
+    for old, new in (("dt = 0.001 ", "dt = 0.05  "), ("alpha1 = 120.0", "alpha1 = 2.0"),
+                     ("alpha2 = 100.0", "alpha2 = 1.0"), ("k = 36.0", "k = 2.0"),
+                     ("kd = 50.0", "kd = 5.0")):
+        assert old in text, old
+        text = text.replace(old, new)
+    text += "\n[controller.terms]\npotential = false\ncompensation = false\n"
     scenario = vcan_workdir / "slow.toml"
     scenario.write_text(text)
     out = vcan_workdir / "run"
