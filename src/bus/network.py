@@ -97,6 +97,9 @@ class Network:
         self.sent = 0
         self.received = 0
         self.tx_filter: Callable[[Frame], Iterable[Frame]] | None = None
+        #: called with every received frame before anything else (a node process's fault
+        #: injector reads the cycle from it: hil.faults.inject.FaultInjector.sensor_clock)
+        self.rx_hook: Callable[[can.Message], None] | None = None
         #: bus.secoc.SecOc: send authenticated CAN FD frames, accept only authentic ones
         self.secoc: Any = None
         self.auth_errors: Counter[int] = Counter()
@@ -183,6 +186,8 @@ class Network:
         self._dispatch(msg)
 
     def _dispatch(self, msg: can.Message) -> None:
+        if self.rx_hook is not None:
+            self.rx_hook(msg)
         if self.capture is not None:
             self.capture.write(msg)
         if self.capture_echo and not msg.is_rx:

@@ -29,7 +29,7 @@ import contextlib
 import math
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -258,6 +258,9 @@ class PlantNode:
         self.startup_timeout = startup_timeout
         self.deadline_fraction = deadline_fraction
         self.external = set(external)
+        #: lockstep: the carriages that cannot answer cycle k (their sensor frame never
+        #: left: a fault injector in this process removed it), not waited for
+        self.cannot_answer: Callable[[int], Collection[int]] | None = None
         self.clock = clock
         self.wait = wait
         self.timing = TimingStats()
@@ -572,7 +575,8 @@ class PlantNode:
                 pump(remaining)  # (an idle pump is no news here: ECU deadlines still run)
             return
         t_end = self.clock() + self.command_timeout
-        while any(j not in self._commands and j not in self._on_fallback
+        mute = self.cannot_answer(k) if self.cannot_answer is not None else ()
+        while any(j not in self._commands and j not in self._on_fallback and j not in mute
                   for j in range(1, n + 1)):
             remaining = t_end - self.clock()
             if remaining <= 0:

@@ -220,3 +220,42 @@ def test_predictive_law_over_vcan_equals_embedded(vcan_host, vcan_workdir: Path,
     vcan = (vcan_workdir / "run" / "trace.csv").read_text()
     assert vcan.count("\n") == 31  # header + 30 cycles of 10 ms
     assert vcan == embedded_trace(tmp_path, *args)
+
+
+VCAN_FAULTS = ("drop:ECU_State_3,start=0.1,duration=0.02",   # in ECU3's process
+               "corrupt:ECU_State_2,start=0.15,duration=0.01",  # in ECU2's
+               "insert:ECU_State_5,start=0.2",  # the attacker's socket, in the plant's
+               "crash:ECU6,start=0.22,duration=0.03")  # ECU6's process stops handling
+
+
+def test_faults_over_vcan_each_node_process_injects_its_own(vcan_host, vcan_workdir: Path,
+                                                            tmp_path: Path):
+    """`hil run --fault` over vcan0: each fault in the process that carries it out, seen
+    by every receiver it reaches, the crashed ECU on the fallback within 3 cycles, and
+    the capture analysed with the DBC shows the corrupted frames."""
+    out = vcan_workdir / "run"
+    args = ["run", "case1", "--end", "0.3", "--bus", "socketcan:vcan0", "--timeout", "3",
+            "--out", str(out), "--no-figures"]
+    for text in VCAN_FAULTS:
+        args += ["--fault", text]
+    res = run_script(vcan_host, vcan_workdir, hil_cmd(*args))
+    assert res.returncode == 0, f"{res.stdout}\n{res.stderr}"
+    stats = json.loads((out / "bus_stats.json").read_text())
+    faults = stats["faults"]
+    assert [row["affected"] for row in faults["injected"]] == [20, 10, 1, 0]
+    receivers = faults["receivers"]
+    assert all(receivers[r]["0x142"]["NONEWDATA"] >= 20
+               for r in ("PLANT", "ECU1", "ECU2", "ECU4", "ECU5")), receivers
+    assert all(receivers[r]["0x141"]["WRONGCRC"] == 10
+               for r in ("PLANT", "ECU1", "ECU3", "ECU4", "ECU5")), receivers
+    assert receivers["PLANT"]["0x144"]["WRONGSEQUENCE"] == 1
+    six = [f for f in faults["fallbacks"] if f["carriage"] == 6]
+    assert six and 222 <= six[0]["start_cycle"] <= 224, faults["fallbacks"]
+    assert stats["ecus"]["ECU6"]["restarts"] == 1
+    analysis_dir = tmp_path / "analysis"
+    res = subprocess.run([*HIL, "analyze", str(out / "capture.log"), "--out",
+                          str(analysis_dir), "--no-figures"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    analysis = json.loads((analysis_dir / "analysis.json").read_text())
+    assert analysis["robustness"]["e2e"]["wrong_crc"] == 10

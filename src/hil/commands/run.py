@@ -181,6 +181,22 @@ def check_capture(args: argparse.Namespace) -> None:
                          + ", ".join(SUPPORTED_SUFFIXES))
 
 
+def check_process_faults(scenario: Scenario, foreign: set[int], interface: str) -> None:
+    """Every fault of a run on an OS-level bus must have a process of ours to carry it
+    out (hil.faults.inject.carrier): not the bus itself, not an ECU we do not run."""
+    from hil.faults.inject import carrier
+
+    for spec in scenario.faults:
+        node = carrier(spec)
+        if node is None:
+            raise UsageError(f"fault {spec.label()}: {spec.kind} needs the timed bus "
+                             f"(simcan,bitrate=...); {interface} has no bit errors to inject")
+        if node.startswith("ECU") and int(node[3:]) in foreign:
+            raise UsageError(f"fault {spec.label()}: {node} carries it out, and {node} is not "
+                             "a Python node of this run (--external-ecu or --c-ecu): inject "
+                             "it between the buses, e.g. with can-utils' cangw")
+
+
 def default_bus(args: argparse.Namespace) -> str:
     """simcan (virtual time) unless the run is paced by the wall clock."""
     return DEFAULT_SPEC if args.mode == "realtime" else TIMED_SPEC
@@ -237,9 +253,11 @@ def run(args: argparse.Namespace) -> int:
         elif spec.options:
             raise UsageError(f"bus {spec}: the embedded virtual bus takes no options "
                              f"(got {', '.join(spec.options)})")
-    if not embedded and (scenario.faults or args.auth or args.keys):
-        raise UsageError(f"faults and --auth are for the embedded buses (simcan, virtual); "
-                         f"on {spec.interface} inject faults with the kernel's tools")
+    if not embedded and (args.auth or args.keys):
+        raise UsageError(f"--auth is for the embedded timed bus (simcan); on "
+                         f"{spec.interface} the nodes send unauthenticated frames")
+    if not embedded:
+        check_process_faults(scenario, set(args.external_ecu) | set(c_ecus), spec.interface)
     clear_run_dir(out)
     if embedded:
         return _run_embedded(scenario, out, mode, args, bus, timed=options,

@@ -14,7 +14,14 @@ Everything happens at bus level, outside the nodes' own logic:
 
 Time: the plant calls `on_cycle(k)` at the start of every cycle (before its sensor
 frames), which is the injector's clock in every harness; on the timed bus `next_time` /
-`fire` also let delayed frames and babbling leave at their virtual instants. Every
+`fire` also let delayed frames and babbling leave at their virtual instants.
+
+On an OS-level bus (one process per node) every node process runs an injector of its own
+for the faults it carries out (`carrier`): a sender's frame faults in the sender, a node
+fault in that ECU, the attacker and the plant's silence in the plant process, whose
+attacker is a socket of its own on the bus. An ECU process has no plant to call
+`on_cycle`: `sensor_clock` reads the Cycle of the ECU's sensor frame as it arrives,
+before the node handles it, so both sides count the same cycles. Every
 frame an injector puts on the bus is a `bus.frame.InjectedFrame`, so a campaign's
 monitor can tell it from the real one (the receivers' checks never look).
 """
@@ -35,10 +42,16 @@ import can
 from bus import layout
 from bus.codec import Codec
 from bus.e2e import COUNTER_MODULO, COUNTER_SHIFT, crc_of_payload, data_id_state
-from bus.errors import InputError
+from bus.errors import DecodeError, InputError
 from bus.frame import Frame, InjectedFrame
 from bus.secoc import FRESHNESS_BYTES, MAC_BYTES, SECURED_LENGTH
-from hil.scenario.faults import FRAME_KINDS, TIMED_KINDS, FaultSpec, masquerade_target
+from hil.scenario.faults import (
+    FRAME_KINDS,
+    NODE_KINDS,
+    TIMED_KINDS,
+    FaultSpec,
+    masquerade_target,
+)
 
 if TYPE_CHECKING:
     from bus.network import Network
@@ -111,19 +124,48 @@ def _sender(name: str) -> str:
     return layout.ecu_node(int(name.rsplit("_", 1)[1]))
 
 
+#: Kinds an attacker node carries out (in a process harness: the plant's process).
+ATTACKER_KINDS = frozenset({"resequence", "insert", "masquerade", "babble"})
+
+
+def carrier(spec: FaultSpec) -> str | None:
+    """The node whose process carries `spec` out when every node is a process of its own:
+    the sender of the frames it changes, the ECU it stops, or PLANT for the attacker and
+    the plant's silence; None for faults of the bus itself (bit errors, bus-off)."""
+    kind = spec.kind
+    if kind in ("drop", "delay", "corrupt", "repeat"):
+        return _sender(spec.target)
+    if kind in ATTACKER_KINDS or kind == "plant_silence":
+        return layout.PLANT_NODE
+    if kind in ("crash", "hang", "restart"):
+        return spec.target
+    return None
+
+
 class FaultInjector:
     """Injects `specs` into one run of an n-carriage train with period `dt`."""
 
     def __init__(self, specs: Sequence[FaultSpec], *, n: int, dt: float, codec: Codec,
-                 clock: Callable[[], float], secured: bool = False) -> None:
+                 clock: Callable[[], float] | None = None, secured: bool = False,
+                 node: str | None = None) -> None:
         """`secured`: the bus carries authenticated frames (bus.secoc); the attacker has
-        no key."""
+        no key. `clock`: the time the log stamps (default: the cycle's start, k·dt).
+        `node`: carry out only the specs whose `carrier` is this node (a node
+        process's injector); the summary still lists every spec, in order, so the
+        processes' summaries add up (`merge_summaries`)."""
         self.specs = tuple(specs)
         self.secured = secured
-        self.n, self.dt, self.codec, self.clock = n, dt, codec, clock
+        self.n, self.dt, self.codec = n, dt, codec
         self.cycle = -1
+        self.clock = clock if clock is not None else self._cycle_start
         self.log: list[Injection] = []
         self._active = [self._activate(s) for s in self.specs]
+        self._running = [a for a in self._active if node is None or carrier(a.spec) == node]
+        for spec in self.specs:
+            if node is not None and carrier(spec) is None:
+                raise FaultSetupError(
+                    f"fault {spec.label()}: {spec.kind} needs the timed bus (simcan with a "
+                    "bitrate): a bus of node processes has no bit errors to inject")
         self._filters: dict[str, list[_Active]] = {}  # sender node -> its frame faults
         self._networks: Mapping[str, Network] = {}
         self._ecus: dict[str, EcuNode] = {}
@@ -132,6 +174,7 @@ class FaultInjector:
         self._medium: Medium | None = None
         self._sniffed: dict[int, deque[bytes]] = {}  # frame ID -> last 64 payloads seen
         self._held: list[tuple[float, int, int, Network, Frame]] = []  # delayed
+        self._unsent_sensors: dict[int, set[int]] = {}  # cycle -> carriages (cannot_answer)
         self._seq = itertools.count()
 
     def _activate(self, spec: FaultSpec) -> _Active:
@@ -147,19 +190,23 @@ class FaultInjector:
                                else self.codec.frame_id(target))
         return active
 
+    def _cycle_start(self) -> float:
+        return max(self.cycle, 0) * self.dt
+
     # -- what a harness asks ---------------------------------------------------------------
     @property
     def needs_attacker(self) -> bool:
         """A node of its own on the bus (replay, insertion, masquerade, babbling)."""
-        return any(s.kind in ("resequence", "insert", "masquerade", "babble")
-                   for s in self.specs)
+        return any(a.spec.kind in ATTACKER_KINDS for a in self._running)
 
-    def attach(self, *, plant: PlantNode, ecus: Sequence[EcuNode],
+    def attach(self, *, plant: PlantNode | None, ecus: Sequence[EcuNode],
                networks: Mapping[str, Network], attacker: can.BusABC | None = None,
                medium: Medium | None = None) -> None:
         """Wire the injector into a run: `networks` by node name (PLANT, ECU1..ECUn; ECUs
-        behind one network may share it), `attacker` a bus of its own on the medium."""
-        for spec in self.specs:
+        behind one network may share it), `attacker` a bus of its own on the medium.
+        Without a `plant` (an ECU's process) the caller drives `on_cycle`
+        (`sensor_clock`)."""
+        for spec in (a.spec for a in self._running):
             if spec.kind in TIMED_KINDS and (medium is None or medium.ideal):
                 raise FaultSetupError(
                     f"fault {spec.label()}: {spec.kind} needs a bus with bit time "
@@ -171,7 +218,10 @@ class FaultInjector:
         self._networks = networks
         self._attacker = attacker
         self._medium = medium
-        for active in self._active:
+        for active in self._running:
+            if active.spec.kind in NODE_KINDS and active.spec.target not in self._ecus:
+                raise FaultSetupError(f"fault {active.spec.label()}: {active.spec.target} "
+                                      "is not a node of this process")
             kind = active.spec.kind
             if kind in ("drop", "delay", "corrupt", "repeat"):
                 self._filters.setdefault(_sender(active.spec.target), []).append(active)
@@ -186,7 +236,36 @@ class FaultInjector:
             net_filters = [a for n2, acts in self._filters.items()
                            if networks[n2] is network for a in acts]
             network.tx_filter = self._make_filter(network, net_filters)
-        plant.on_cycle = self.on_cycle
+        if plant is not None:
+            plant.on_cycle = self.on_cycle
+
+    def sensor_clock(self, k: int) -> Callable[[can.Message], None]:
+        """An ECU process's clock (a `Network.rx_hook`): cycle c starts when ECU k's
+        sensor frame of cycle c arrives, before the node handles it, as the plant's
+        `on_cycle(c)` comes before it sends that frame. The frame's Cycle counts modulo
+        2^bits; a frame that is not newer (a repeat, a replay) does not move the clock."""
+        frame_id = layout.sensor_id(k)
+        message = self.codec.message(frame_id)
+        modulo = 1 << (self.codec.cycle_bits(frame_id) or 8)
+
+        def hook(msg: can.Message) -> None:
+            if msg.arbitration_id != frame_id or len(msg.data) < 8:
+                return
+            try:
+                raw = int(message.decode_payload(int.from_bytes(msg.data[:8], "little"))
+                          ["Cycle"])
+            except (KeyError, ValueError, DecodeError):
+                return  # undecodable: the receivers will say so
+            if self.cycle < 0:
+                cycle = raw
+            else:
+                ahead = (raw - self.cycle) % modulo
+                if ahead == 0 or ahead > modulo // 2:
+                    return
+                cycle = self.cycle + ahead
+            self.on_cycle(cycle)
+
+        return hook
 
     def next_time(self) -> float | None:
         """The next virtual instant the injector must act (a delayed frame leaves)."""
@@ -210,7 +289,7 @@ class FaultInjector:
             while self._held and self._held[0][1] <= k:
                 _, _, _, network, frame = heapq.heappop(self._held)
                 network.transmit(frame)
-        for active in self._active:
+        for active in self._running:
             if active.done or not active.active(k):
                 if active.last is not None and k == active.last + 1:
                     self._end(active)
@@ -250,6 +329,7 @@ class FaultInjector:
                     a.affected += 1
                     if a.affected == 1:
                         self._note(a, "the plant stops sending")
+                    self._unsent(frame.arbitration_id)
                     return ()
             rules = by_id.get(frame.arbitration_id)
             if not rules:
@@ -263,9 +343,27 @@ class FaultInjector:
                 if (a.seen - 1) % every or not a.room():
                     continue
                 frames = self._apply(a, network, frames)
+                if a.spec.kind in ("drop", "delay") or (
+                        a.spec.kind == "corrupt" and not a.spec.option("repair_crc")):
+                    self._unsent(frame.arbitration_id)
             return frames
 
         return tx_filter
+
+    def _unsent(self, frame_id: int) -> None:
+        """Note a sensor frame of this cycle that no ECU will accept (removed, held back,
+        its CRC broken): that ECU cannot answer the cycle."""
+        if layout.SENSOR_BASE <= frame_id < layout.STATE_BASE:
+            carriage = frame_id - layout.SENSOR_BASE + 1
+            self._unsent_sensors.setdefault(self.cycle, set()).add(carriage)
+
+    def cannot_answer(self, k: int) -> frozenset[int]:
+        """The carriages whose sensor frame of cycle k this injector kept from them
+        (`PlantNode.cannot_answer`: in lockstep over an OS-level bus the plant does not
+        wait for their commands, as the embedded harness sees that none can come)."""
+        for old in [c for c in self._unsent_sensors if c < k - 1]:
+            del self._unsent_sensors[old]
+        return frozenset(self._unsent_sensors.get(k, ()))
 
     def _apply(self, a: _Active, network: Network, frames: list[Frame]) -> list[Frame]:
         kind = a.spec.kind
@@ -450,6 +548,20 @@ class FaultInjector:
         """Per spec: what it was and how many frames or actions it affected."""
         return [{**a.spec.to_json(), "first_cycle": a.first, "last_cycle": a.last,
                  "affected": a.affected} for a in self._active]
+
+
+def merge_summaries(summaries: Sequence[Sequence[Mapping[str, Any]]]) -> list[dict[str, Any]]:
+    """One summary from the node processes' (`FaultInjector.summary`, every spec in the
+    same order in each): what each spec affected, added up over the processes."""
+    if not summaries:
+        return []
+    merged = [dict(entry) for entry in summaries[0]]
+    for other in summaries[1:]:
+        if len(other) != len(merged):
+            raise ValueError(f"fault summaries of {len(merged)} and {len(other)} specs")
+        for entry, more in zip(merged, other, strict=True):
+            entry["affected"] += more["affected"]
+    return merged
 
 
 def _injected(frame: can.Message, data: bytes | bytearray | None = None) -> InjectedFrame:

@@ -13,6 +13,9 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+
+import can
 
 from bus import layout
 from bus.capture import open_capture
@@ -25,9 +28,11 @@ from bus.stats import BusStatistics
 from ecu.driver import serve_async, serve_blocking
 from ecu.errors import EcuFault
 from ecu.node import EcuNode
+from hil.faults.inject import FaultInjector, FaultSetupError
 from hil.harness.errors import RunInterrupted, describe
-from hil.harness.lifecycle import plant_for
+from hil.harness.lifecycle import fault_report, plant_for
 from hil.results.busreport import BusRunReport, bus_run_report, write_bus_run_dir
+from hil.results.jsonio import write_json
 from hil.results.metrics import Metrics
 from hil.results.trace import Trace
 from hil.scenario import Scenario
@@ -77,6 +82,8 @@ def plant_process(
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     network = None
     plant = None
+    injector: FaultInjector | None = None
+    attacker: can.BusABC | None = None
     error = None
     t0 = time.perf_counter()
     try:
@@ -85,6 +92,14 @@ def plant_process(
         plant, record = plant_for(scenario, network, trace, mode=mode,
                                   command_timeout=command_timeout,
                                   startup_timeout=startup_timeout, external=external)
+        if scenario.faults:
+            injector = FaultInjector(scenario.faults, n=n, dt=dt, codec=codec,
+                                     node=layout.PLANT_NODE)
+            if injector.needs_attacker:  # a socket of its own: it hears the plant's frames
+                attacker = open_bus(bus_spec)
+            injector.attach(plant=plant, ecus=(), networks={layout.PLANT_NODE: network},
+                            attacker=attacker)
+            plant.cannot_answer = injector.cannot_answer
 
         def pump(timeout: float) -> None:
             network.poll(timeout)
@@ -103,10 +118,15 @@ def plant_process(
         capture.close()
         if network is not None:
             network.close()
+        if attacker is not None:
+            attacker.shutdown()
     timing = plant.timing if plant is not None else TimingStats()
+    faults = (fault_report(plant, (), injector)
+              if plant is not None and scenario.faults else None)
     report = bus_run_report(stats=stats, timing=timing, n=n, cycles=trace.length, dt=dt,
                             bitrate=bitrate, codec=codec, network=network,
-                            wall=wall, mode=mode, harness="processes", error=error)
+                            wall=wall, mode=mode, harness="processes", error=error,
+                            faults=faults)
     metrics = write_bus_run_dir(out, scenario, trace, report, figures=figures,
                                 figure_progress=figure_progress)
     return (0 if error is None else 1), metrics, report
@@ -122,11 +142,15 @@ def ecu_process(
     startup_timeout: float = 120.0,
     use_async: bool | None = None,
     diagnostics: bool = True,
+    report: Path | None = None,
 ) -> int:
     """Run ECU k on an OS-level bus until the plant stops; returns the exit code.
 
     `use_async` None picks asyncio for lockstep and the blocking driver for real time,
     whose socket waits resolve µs where an event loop's timer resolves about 1 ms.
+    The scenario's faults that this ECU carries out (its frames', its own crash or hang)
+    are injected here (hil.faults.inject). `report`: write what the node counted and
+    injected there at the end, as JSON (`EcuReport`), for the launcher to merge.
     """
     if use_async is None:
         use_async = mode is not Mode.REALTIME
@@ -151,6 +175,17 @@ def ecu_process(
                                       else EcuNode.LOCKSTEP_NEIGHBOUR_TIMEOUT_S),
                    sensor_timeout=dt if realtime else None,
                    diagnostics=diagnostics, plausible_accel=scenario.plausible_accel())
+    injector = None
+    if scenario.faults:
+        node_name = layout.ecu_node(k)
+        try:
+            injector = FaultInjector(scenario.faults, n=n, dt=dt, codec=codec, node=node_name)
+            injector.attach(plant=None, ecus=[node], networks={node_name: network})
+        except FaultSetupError as exc:
+            print(f"hil ecu {k}: {exc}", file=sys.stderr)
+            network.close()
+            return 2
+        network.rx_hook = injector.sensor_clock(k)
     try:
         if use_async:
             asyncio.run(serve_async(node, idle_timeout=idle_timeout,
@@ -164,4 +199,20 @@ def ecu_process(
         return 130
     finally:
         network.close()
+        if report is not None:
+            write_json(report, ecu_report(node, injector))
     return 0
+
+
+def ecu_report_name(k: int) -> str:
+    """The file ECU k's process leaves in the run directory (hil.harness.processes)."""
+    return f"ecu-report-{k}.json"
+
+
+def ecu_report(node: EcuNode, injector: FaultInjector | None) -> dict[str, Any]:
+    """What an ECU process counted and injected: its part of the run's bus_stats.json."""
+    return {"node": layout.ecu_node(node.k), "counters": node.counters(),
+            "receivers": node.receiver_counts(), "neighbour_drops": node.drops,
+            "injected": injector.summary() if injector is not None else [],
+            "injections": ([i.to_json() for i in injector.log[:200]]
+                           if injector is not None else [])}

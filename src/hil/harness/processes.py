@@ -19,12 +19,19 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from bus.factory import BusSpec
 from bus.layout import Mode
-from hil.harness.nodes import ECU_EXIT_PLANT_ABORTED, ecu_process, plant_process
+from hil.faults.inject import merge_summaries
+from hil.harness.nodes import (
+    ECU_EXIT_PLANT_ABORTED,
+    ecu_process,
+    ecu_report_name,
+    plant_process,
+)
 from hil.harness.programs import ProgramNode, c_ecu_node
-from hil.results.jsonio import write_json
+from hil.results.jsonio import strict_loads, write_json
 from hil.results.progress import ProgressBar
 from hil.scenario import Scenario
 
@@ -56,11 +63,11 @@ def _plant_child(scenario: Scenario, bus: str | BusSpec, out: Path, kwargs: dict
 
 
 def _ecu_child(k: int, scenario: Scenario, bus: str | BusSpec, mode: Mode,
-               diagnostics: bool) -> None:
+               diagnostics: bool, report: Path) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    code = ecu_process(k, scenario, bus, mode=mode, diagnostics=diagnostics)
+    code = ecu_process(k, scenario, bus, mode=mode, diagnostics=diagnostics, report=report)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
@@ -121,7 +128,8 @@ def launch(
                                           diagnostics=diagnostics)
             continue
         procs[f"ECU{k}"] = ctx.Process(target=_ecu_child,
-                                       args=(k, scenario, bus, mode, diagnostics),
+                                       args=(k, scenario, bus, mode, diagnostics,
+                                             out / ecu_report_name(k)),
                                        name=f"hil-ecu{k}", daemon=False)
     procs["PLANT"] = ctx.Process(target=_plant_child, args=(scenario, bus, out, kwargs),
                                  name="hil-plant", daemon=False)
@@ -141,7 +149,51 @@ def launch(
         ChildReport(name, p.pid, p.exitcode, _describe(p.exitcode)) for name, p in procs.items()
     ])
     write_json(out / "launch.json", result)
+    merge_ecu_reports(out)
     return result
+
+
+def merge_ecu_reports(out: Path) -> None:
+    """Add what the ECU processes counted and injected (their `ecu-report-K.json`) to the
+    plant's bus_stats.json and metrics.json: the run's results then say what the embedded
+    harness's say, whichever process saw it. Nothing to do if the plant wrote neither."""
+    reports = []
+    for path in sorted(out.glob("ecu-report-*.json"),
+                       key=lambda p: int(p.stem.rsplit("-", 1)[1])):
+        try:
+            reports.append(strict_loads(path.read_text(encoding="utf-8")))
+        except (OSError, ValueError) as exc:  # a killed ECU may leave half a file
+            print(f"hil run: {path.name} not merged: {exc}", file=sys.stderr)
+    if not reports:
+        return
+    stats_path, metrics_path = out / "bus_stats.json", out / "metrics.json"
+    if stats_path.exists():
+        write_json(stats_path, _with_ecus(strict_loads(stats_path.read_text()), reports))
+    if metrics_path.exists():
+        metrics = strict_loads(metrics_path.read_text())
+        if isinstance(metrics.get("extra"), dict):
+            metrics["extra"] = _with_ecus(metrics["extra"], reports)
+            write_json(metrics_path, metrics)
+
+
+def _with_ecus(stats: dict[str, Any], reports: list[dict[str, Any]]) -> dict[str, Any]:
+    stats["ecus"] = {**stats.get("ecus", {}), **{r["node"]: r["counters"] for r in reports}}
+    faults = stats.get("faults")
+    if faults:
+        faults["injected"] = merge_summaries(
+            [faults["injected"], *(r["injected"] for r in reports if r["injected"])])
+        faults["injections"] = sorted(
+            faults["injections"] + [i for r in reports for i in r["injections"]],
+            key=lambda i: (i["cycle"], i["time_s"]))[:200]
+        for r in reports:
+            if r["receivers"]:
+                faults["receivers"][r["node"]] = r["receivers"]
+            if r["neighbour_drops"]:
+                faults["neighbour_drops"][r["node"]] = r["neighbour_drops"]
+        faults["faults_seen"] = (sum(c for node in faults["receivers"].values()
+                                     for ids in node.values() for c in ids.values())
+                                 + len(faults["fallbacks"]))
+    return stats
 
 
 def _supervise(procs: dict[str, mp.process.BaseProcess | ProgramNode]) -> tuple[str, str]:

@@ -52,8 +52,8 @@ def clear_run_dir(out: Path) -> None:
         out.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
-        for png in out.glob("*.png"):
-            png.unlink()
+        for old in [*out.glob("*.png"), *out.glob("ecu-report-*.json")]:
+            old.unlink()
         probe = out / ".hil-write-test"
         probe.write_bytes(b"")
         probe.unlink()

@@ -1,0 +1,180 @@
+"""Faults with one injector per node process, as `hil run --bus socketcan:vcan0 --fault`
+runs them: here the plant process's code in this thread and each ECU process's code in a
+thread of its own, every node on a python-can virtual bus of its own (no vcan needed; the
+same over vcan0 in tests/vcan/test_vcan_hil.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import threading
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.harness.nodes import ecu_process, ecu_report_name, plant_process
+from hil.harness.processes import merge_ecu_reports
+from hil.scenario import Scenario, load_scenario
+from hil.scenario.loader import fault_from_option
+
+CASE1_FAULTS = ("drop:ECU_State_3,start=0.1,duration=0.02",
+                "corrupt:PLANT_Sensor_4,start=0.15,duration=0.01,repair_crc=true",
+                "insert:ECU_State_5,start=0.2")
+
+
+def with_faults(name: str, *texts: str, end: float = 0.3) -> Scenario:
+    scenario = load_scenario(name).with_end(end)
+    return dataclasses.replace(scenario, faults=tuple(
+        fault_from_option(text, scenario, i) for i, text in enumerate(texts)))
+
+
+def run_as_processes(scenario: Scenario, out: Path) -> tuple[int, dict[int, int], dict]:
+    """The plant node process's code here, ECU k's in thread k; returns the plant's exit
+    code, each ECU's, and the merged bus_stats.json."""
+    bus = f"virtual:faults-{uuid.uuid4().hex}"
+    codes: dict[int, int] = {}
+
+    def ecu(k: int) -> None:
+        codes[k] = ecu_process(k, scenario, bus, idle_timeout=20.0,
+                               report=out / ecu_report_name(k))
+
+    threads = [threading.Thread(target=ecu, args=(k,), daemon=True)
+               for k in range(1, scenario.n + 1)]
+    for thread in threads:
+        thread.start()
+    # command_timeout > the 1 s an ECU waits for a lost neighbour before it goes on
+    code, _, _ = plant_process(scenario, bus, out, figures=False, command_timeout=2.0)
+    for thread in threads:
+        thread.join(30.0)
+    merge_ecu_reports(out)
+    return code, codes, json.loads((out / "bus_stats.json").read_text())
+
+
+def embedded_run(case: str, end: float, texts: tuple[str, ...], tmp_path: Path
+                 ) -> tuple[str, dict]:
+    """`hil run` of the same faults on the embedded virtual bus: its trace and bus_stats."""
+    out = tmp_path / "embedded"
+    args = [sys.executable, "-m", "hil", "run", case, "--end", f"{end:g}",
+            "--bus", "virtual", "--out", str(out), "--no-figures", "-q"]
+    for text in texts:
+        args += ["--fault", text]
+    res = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return ((out / "trace.csv").read_text(),
+            json.loads((out / "bus_stats.json").read_text()))
+
+
+def test_each_process_injects_its_own_faults_as_the_embedded_harness_does(
+        tmp_path: Path) -> None:
+    """A neighbour's state lost (ECU3's process), a sensor frame changed with a repaired
+    CRC (the plant's), a forged state inserted (the attacker, in the plant's process):
+    injected as often as in the embedded harness, and seen by every receiver.
+
+    Not compared frame for frame: across processes a neighbour that was dropped is not
+    waited for, so whether its first frames back arrive before or after a receiver
+    computes is a race (as on a real bus), and its E2E state machine may take a few
+    cycles more to accept it again than in the embedded harness's fixed order."""
+    scenario = with_faults("case1", *CASE1_FAULTS)
+    out = tmp_path / "run"
+    code, ecu_codes, stats = run_as_processes(scenario, out)
+    assert code == 0 and set(ecu_codes.values()) == {0}, stats["error"]
+    _, embedded = embedded_run("case1", 0.3, CASE1_FAULTS, tmp_path)
+    faults, want = stats["faults"], embedded["faults"]
+    assert [row["affected"] for row in faults["injected"]] == \
+        [row["affected"] for row in want["injected"]] == [20, 10, 1]
+    assert {(i["kind"], i["target"]) for i in faults["injections"]} == {
+        ("drop", "ECU_State_3"), ("corrupt", "PLANT_Sensor_4"), ("insert", "ECU_State_5")}
+    receivers = faults["receivers"]
+    others = ["PLANT"] + [f"ECU{k}" for k in (1, 2, 4, 5, 6)]
+    assert all(receivers[r]["0x142"]["NONEWDATA"] >= 20 for r in others), receivers
+    assert receivers["ECU4"]["0x103"]["implausible"] >= 1  # the repaired-CRC sensor frame
+    assert all(receivers[r]["0x144"]["WRONGSEQUENCE"] == 1
+               for r in ["PLANT"] + [f"ECU{k}" for k in (1, 2, 3, 4, 6)])
+    assert set(faults["neighbour_drops"]) == {f"ECU{k}" for k in (1, 2, 4, 5, 6)}
+    assert faults["fallbacks"] == want["fallbacks"] == []
+    assert faults["safe"] is want["safe"] is True
+    assert {k: c["computed"] for k, c in stats["ecus"].items()} == \
+        {k: c["computed"] for k, c in embedded["ecus"].items()}
+    assert (out / "ecu-report-3.json").exists()  # what ECU3's process counted, kept
+
+
+def test_a_crashed_ecu_process_gets_the_fallback_within_three_cycles_and_comes_back(
+        tmp_path: Path) -> None:
+    """ECU4's process stops handling frames for 50 ms: the plant waits out its command
+    timeout for cycles 100..102 only, puts carriage 4 on the fallback brake, and lets it
+    back when ECU4 has restarted and rejoined."""
+    scenario = with_faults("case1", "crash:ECU4,start=0.1,duration=0.05")
+    code, ecu_codes, stats = run_as_processes(scenario, tmp_path / "run")
+    assert code == 0 and set(ecu_codes.values()) == {0}, stats["error"]
+    faults = stats["faults"]
+    assert [(f["carriage"], f["start_cycle"]) for f in faults["fallbacks"]] == [(4, 102)]
+    assert faults["fallbacks"][0]["end_cycle"] is not None  # ECU4 came back
+    assert stats["ecus"]["ECU4"]["restarts"] == 1
+    waited = [t.split(":")[0] for t in faults["lockstep_timeouts"]]
+    assert waited == ["cycle 100", "cycle 101", "cycle 102"], waited
+    detail = [i["detail"] for i in faults["injections"] if i["kind"] == "crash"]
+    assert detail == ["stops handling frames and sending", "restarts in BOOT"]
+
+
+def test_a_silent_plant_process_is_not_waited_for(tmp_path: Path) -> None:
+    """The plant's frames of cycles 200..204 never leave: no ECU can answer those cycles,
+    and the plant knows it (its injector kept the frames back), so it waits out no command
+    timeout; every carriage gets the fallback brake, as in the embedded harness."""
+    texts = ("plant_silence:PLANT,start=0.2,duration=0.005",)
+    code, ecu_codes, stats = run_as_processes(with_faults("case1", *texts), tmp_path / "run")
+    assert code == 0 and set(ecu_codes.values()) == {0}, stats["error"]
+    assert stats["faults"]["lockstep_timeouts"] == []
+    _, embedded = embedded_run("case1", 0.3, texts, tmp_path)
+    assert stats["faults"]["fallbacks"] == embedded["faults"]["fallbacks"]
+    assert {f["carriage"] for f in stats["faults"]["fallbacks"]} == set(range(1, 7))
+
+
+@pytest.mark.parametrize(("extra", "says"), [
+    (["--fault", "bit_errors:ECU3,start=0.1"], "needs the timed bus"),
+    (["--fault", "drop:ECU_State_3,start=0.1", "--external-ecu", "3"],
+     "ECU3 is not a Python node of this run"),
+    (["--auth"], "--auth is for the embedded timed bus"),
+])
+def test_faults_an_os_level_bus_cannot_carry_out_are_refused_before_anything_starts(
+        tmp_path: Path, extra: list[str], says: str) -> None:
+    res = subprocess.run([sys.executable, "-m", "hil", "run", "case1", "--end", "0.3",
+                          "--bus", "socketcan:vcan0", "--out", str(tmp_path / "run"), *extra],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert says in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "run").exists()  # refused before the run directory
+
+
+def test_an_ecu_process_refuses_a_fault_of_the_bus_itself(capsys) -> None:
+    scenario = with_faults("case1", "bus_off:ECU2,start=0.1")
+    assert ecu_process(2, scenario, f"virtual:refuse-{uuid.uuid4().hex}") == 2
+    assert "bus_off needs the timed bus" in capsys.readouterr().err
+
+
+def test_the_processes_summaries_add_up_and_the_sensor_clock_unwraps_the_cycle() -> None:
+    from bus import layout
+    from bus.codec import Codec
+    from hil.faults.inject import FaultInjector, merge_summaries
+
+    scenario = with_faults("case1", "drop:ECU_State_3,start=0.1", "crash:ECU3,start=0.2")
+    codec = Codec.for_carriages(6)
+    parts = [FaultInjector(scenario.faults, n=6, dt=0.001, codec=codec, node=node).summary()
+             for node in ("PLANT", "ECU3")]
+    parts[1][0]["affected"] = 7
+    assert [e["affected"] for e in merge_summaries(parts)] == [7, 0]
+    injector = FaultInjector(scenario.faults, n=6, dt=0.001, codec=codec, node="ECU5")
+    hook = injector.sensor_clock(5)
+    sender = Codec.for_carriages(6)
+    bits = codec.cycle_bits(layout.sensor_id(5))
+    assert bits is not None
+    seen = []
+    for k in [*range(0, 3 * (1 << bits)), 3 * (1 << bits) - 4]:  # wraps, then a replay
+        data = sender.encode("PLANT_Sensor_5", {"Cycle": k % (1 << bits), "AdhesionLimited": 0,
+                                                "Velocity": 10.0, "Position": 1.0})
+        hook(can.Message(arbitration_id=layout.sensor_id(5), data=data, is_extended_id=False))
+        seen.append(injector.cycle)
+    assert seen == [*range(0, 3 * (1 << bits)), 3 * (1 << bits) - 1]
