@@ -371,12 +371,15 @@ class PlantNode:
             self.diag_sink(cycle, k - 1, index, values[signal])
 
     # -- send ----------------------------------------------------------------------------
-    def send_control(self, run_state: RunState, cycle: int = 0) -> None:
+    def send_control(self, run_state: RunState, cycle: int = 0, *,
+                     run_info: bool = True) -> None:
         self.network.send(layout.CONTROL, {
             "RunState": int(run_state), "Carriages": self.n,
             "CyclePeriod": layout.cycle_period_us(self.dt), "Mode": int(self.mode),
             "Cycle": cycle % (1 << 16),
         })
+        if not run_info:
+            return
         for page, index, value in self.run_info:
             self.network.send(layout.RUN_INFO, {
                 "InfoPage": int(page), "Index": index, layout.INFO_SIGNALS[page][0]: value})
@@ -545,12 +548,20 @@ class PlantNode:
         while self.clock() < t_end and self._diag_of_cycle[self.cycle] < expected:
             if pump(0.01) is True:
                 break  # nothing more can come
-        self.send_control(RunState.STOPPED, self.cycle + 1)
+        self._send_final(RunState.STOPPED, self.cycle + 1)
+
+    def _send_final(self, run_state: RunState, cycle: int) -> None:
+        """The last run state, twice: an event stream refuses the first frame after a lost
+        one and re-synchronises on it (bus.stream, EVENT), so after a lost PLANT_Control
+        one STOPPED would leave every ECU running until its idle timeout. The second
+        frame costs nothing where the first got through (a run state only moves on)."""
+        self.send_control(run_state, cycle)
+        self.send_control(run_state, cycle, run_info=False)
 
     def abort(self) -> None:
         """Tell every ECU the run is over because of an error (best effort)."""
         with contextlib.suppress(Exception):  # the bus may be the thing that failed
-            self.send_control(RunState.ABORTED, max(self.cycle, 0))
+            self._send_final(RunState.ABORTED, max(self.cycle, 0))
 
     # -- one cycle -----------------------------------------------------------------------
     def _send_sensors(self, k: int) -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 import can
 import pytest
 
+from bus.secoc import KeyRing
 from hil.harness.nodes import ecu_process, ecu_report_name, plant_process
 from hil.harness.processes import merge_ecu_reports
 from hil.scenario import Scenario, load_scenario
@@ -32,7 +33,8 @@ def with_faults(name: str, *texts: str, end: float = 0.3) -> Scenario:
         fault_from_option(text, scenario, i) for i, text in enumerate(texts)))
 
 
-def run_as_processes(scenario: Scenario, out: Path) -> tuple[int, dict[int, int], dict]:
+def run_as_processes(scenario: Scenario, out: Path, keys: KeyRing | None = None
+                     ) -> tuple[int, dict[int, int], dict]:
     """The plant node process's code here, ECU k's in thread k; returns the plant's exit
     code, each ECU's, and the merged bus_stats.json."""
     bus = f"virtual:faults-{uuid.uuid4().hex}"
@@ -40,14 +42,15 @@ def run_as_processes(scenario: Scenario, out: Path) -> tuple[int, dict[int, int]
 
     def ecu(k: int) -> None:
         codes[k] = ecu_process(k, scenario, bus, idle_timeout=20.0,
-                               report=out / ecu_report_name(k))
+                               report=out / ecu_report_name(k), keys=keys)
 
     threads = [threading.Thread(target=ecu, args=(k,), daemon=True)
                for k in range(1, scenario.n + 1)]
     for thread in threads:
         thread.start()
     # command_timeout > the 1 s an ECU waits for a lost neighbour before it goes on
-    code, _, _ = plant_process(scenario, bus, out, figures=False, command_timeout=2.0)
+    code, _, _ = plant_process(scenario, bus, out, figures=False, command_timeout=2.0,
+                               keys=keys)
     for thread in threads:
         thread.join(30.0)
     merge_ecu_reports(out)
@@ -137,7 +140,7 @@ def test_a_silent_plant_process_is_not_waited_for(tmp_path: Path) -> None:
     (["--fault", "bit_errors:ECU3,start=0.1"], "needs the timed bus"),
     (["--fault", "drop:ECU_State_3,start=0.1", "--external-ecu", "3"],
      "ECU3 is not a Python node of this run"),
-    (["--auth"], "--auth is for the embedded timed bus"),
+    (["--auth", "--external-ecu", "3"], "every node must hold the run's keys"),
 ])
 def test_faults_an_os_level_bus_cannot_carry_out_are_refused_before_anything_starts(
         tmp_path: Path, extra: list[str], says: str) -> None:
@@ -178,3 +181,38 @@ def test_the_processes_summaries_add_up_and_the_sensor_clock_unwraps_the_cycle()
         hook(can.Message(arbitration_id=layout.sensor_id(5), data=data, is_extended_id=False))
         seen.append(injector.cycle)
     assert seen == [*range(0, 3 * (1 << bits)), 3 * (1 << bits) - 1]
+
+
+def test_with_authentication_a_forged_command_is_refused_by_the_plant_process(
+        tmp_path: Path) -> None:
+    """--auth across node processes: the attacker in the plant's process has no key, so
+    every forged ECU_Command_3 fails its MAC at the plant and changes nothing: the trace
+    is the clean run's (which is the embedded harness's)."""
+    scenario = with_faults("case1", "masquerade:ECU_Command_3,start=0.1,duration=0.02")
+    code, ecu_codes, stats = run_as_processes(scenario, tmp_path / "run",
+                                              keys=KeyRing.for_train(6))
+    assert code == 0 and set(ecu_codes.values()) == {0}, stats["error"]
+    faults = stats["faults"]
+    assert faults["injected"][0]["affected"] == 20
+    assert faults["receivers"] == {"PLANT": {"0x182": {"auth_failed": 20}}}
+    clean, _ = embedded_run("case1", 0.3, (), tmp_path)
+    assert (tmp_path / "run" / "trace.csv").read_text() == clean
+    frames = [line.split()[2] for line in
+              (tmp_path / "run" / "capture.log").read_text().splitlines()]
+    # candump -L's CAN FD frames: ID##<flags digit><32 hex digits>, 16 secured bytes each
+    assert frames and {len(f.split("##")[1]) for f in frames if "##" in f} == {1 + 2 * 16}
+    assert all("##" in f for f in frames)
+
+
+def test_every_ecu_stops_at_the_end_even_after_a_lost_control_frame(tmp_path: Path) -> None:
+    """ECU4 restarts at 0.15 s and the plant re-announces RUNNING for it; a silence of the
+    plant then swallows one of those PLANT_Control frames. Every receiver refuses the
+    next control frame (a counter jump on an event stream, bus.stream) and re-synchronises
+    on it: the plant sends its final STOPPED twice, so every ECU still stops (with one
+    STOPPED they ran on until their idle timeout and exited 1)."""
+    scenario = with_faults("case1", "crash:ECU4,start=0.1,duration=0.05",
+                           "plant_silence:PLANT,start=0.2,duration=0.005")
+    code, ecu_codes, stats = run_as_processes(scenario, tmp_path / "run")
+    assert code == 0 and ecu_codes == {k: 0 for k in range(1, 7)}, stats["error"]
+    refused = [stats["faults"]["receivers"][f"ECU{k}"]["0x010"] for k in (1, 2, 3, 5, 6)]
+    assert all(r["out_of_sequence"] == 1 for r in refused), refused

@@ -259,3 +259,23 @@ def test_faults_over_vcan_each_node_process_injects_its_own(vcan_host, vcan_work
     assert res.returncode == 0, res.stderr
     analysis = json.loads((analysis_dir / "analysis.json").read_text())
     assert analysis["robustness"]["e2e"]["wrong_crc"] == 10
+
+
+def test_authenticated_frames_over_vcan_refuse_a_forged_command(vcan_host, vcan_workdir: Path,
+                                                               tmp_path: Path):
+    """`hil run --auth` over vcan0 (CAN FD, mtu 72): every node process signs and checks
+    its frames; the attacker's forged ECU_Command_3 fails its MAC at the plant and the
+    trace is the clean embedded run's."""
+    out = vcan_workdir / "run"
+    res = run_script(vcan_host, vcan_workdir, hil_cmd(
+        "run", "case1", "--end", "0.2", "--bus", "socketcan:vcan0", "--auth", "--timeout", "3",
+        "--fault", "masquerade:ECU_Command_3,start=0.1,duration=0.02", "--out", str(out),
+        "--no-figures"))
+    assert res.returncode == 0, f"{res.stdout}\n{res.stderr}"
+    faults = json.loads((out / "bus_stats.json").read_text())["faults"]
+    assert faults["injected"][0]["affected"] == 20
+    assert faults["receivers"] == {"PLANT": {"0x182": {"auth_failed": 20}}}
+    assert (out / "trace.csv").read_text() == embedded_trace(tmp_path, "case1", "--end", "0.2")
+    with can.LogReader(str(out / "capture.log")) as reader:
+        frames = list(reader)
+    assert frames and all(m.is_fd and len(m.data) == 16 for m in frames)

@@ -112,8 +112,9 @@ def add_subparser(subparsers) -> None:
 
 def add_auth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--auth", action="store_true",
-                   help="authenticated frames (SecOC-style AES-CMAC and freshness, CAN FD; "
-                        "simcan only); keys generated for the run unless --keys")
+                   help="authenticated frames (SecOC-style AES-CMAC and freshness, CAN FD: "
+                        "simcan, or an OS-level bus that carries CAN FD, e.g. vcan0 with "
+                        "mtu 72); keys generated for the run unless --keys")
     p.add_argument("--keys", metavar="FILE",
                    help="SecOC key file (TOML [keys] NODE = \"32 hex digits\"); implies --auth")
 
@@ -253,9 +254,10 @@ def run(args: argparse.Namespace) -> int:
         elif spec.options:
             raise UsageError(f"bus {spec}: the embedded virtual bus takes no options "
                              f"(got {', '.join(spec.options)})")
-    if not embedded and (args.auth or args.keys):
-        raise UsageError(f"--auth is for the embedded timed bus (simcan); on "
-                         f"{spec.interface} the nodes send unauthenticated frames")
+    if not embedded and (args.auth or args.keys) and (c_ecus or args.external_ecu):
+        raise UsageError("--auth: every node must hold the run's keys, and the C ECU "
+                         "(--c-ecu) has no SecOC, an external ECU (--external-ecu) no keys "
+                         "from this run: leave them out, or run without --auth")
     if not embedded:
         check_process_faults(scenario, set(args.external_ecu) | set(c_ecus), spec.interface)
     clear_run_dir(out)
@@ -277,7 +279,8 @@ def run(args: argparse.Namespace) -> int:
                                   "capture_name": args.capture,
                                   "expect_diag": not args.no_diag},
                     diagnostics=not args.no_diag, c_ecus=c_ecus, c_program=c_program,
-                    show_progress=not quiet and sys.stderr.isatty())
+                    show_progress=not quiet and sys.stderr.isatty(),
+                    keys=keys_from_args(args, scenario.n))
     reason = None if result.status == "ok" else result.reason
     emit(args, lambda: _results_table(out),
          lambda: result_json(out, bus, result.exit_code, reason))

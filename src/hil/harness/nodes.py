@@ -24,6 +24,7 @@ from bus.errors import BusError
 from bus.factory import BusSpec, filters_for, open_bus
 from bus.layout import DEFAULT_BITRATE, Mode
 from bus.network import Network
+from bus.secoc import KeyRing, SecOc
 from bus.stats import BusStatistics
 from ecu.driver import serve_async, serve_blocking
 from ecu.errors import EcuFault
@@ -71,8 +72,10 @@ def plant_process(
     capture_name: str = "capture.log",
     expect_diag: bool = True,
     figure_progress: Callable[[int, int], None] | None = None,
+    keys: KeyRing | None = None,
 ) -> tuple[int, Metrics | None, BusRunReport]:
-    """Run the plant node on an OS-level bus; returns (exit code, metrics, bus report)."""
+    """Run the plant node on an OS-level bus; returns (exit code, metrics, bus report).
+    `keys`: authenticated CAN FD frames (bus.secoc), as every node of the run has."""
     out.mkdir(parents=True, exist_ok=True)
     n, dt = scenario.n, scenario.dt
     codec = Codec.for_carriages(n)
@@ -87,16 +90,17 @@ def plant_process(
     error = None
     t0 = time.perf_counter()
     try:
-        bus = open_bus(bus_spec, can_filters=filters_for(ecu_ids(n)))
+        bus = open_bus(bus_spec, fd=keys is not None, can_filters=filters_for(ecu_ids(n)))
         network = Network(bus, codec, capture=stats, name="PLANT")
+        network.secoc = secoc_for(keys, codec)
         plant, record = plant_for(scenario, network, trace, mode=mode,
                                   command_timeout=command_timeout,
                                   startup_timeout=startup_timeout, external=external)
         if scenario.faults:
             injector = FaultInjector(scenario.faults, n=n, dt=dt, codec=codec,
-                                     node=layout.PLANT_NODE)
+                                     node=layout.PLANT_NODE, secured=keys is not None)
             if injector.needs_attacker:  # a socket of its own: it hears the plant's frames
-                attacker = open_bus(bus_spec)
+                attacker = open_bus(bus_spec, fd=keys is not None)
             injector.attach(plant=plant, ecus=(), networks={layout.PLANT_NODE: network},
                             attacker=attacker)
             plant.cannot_answer = injector.cannot_answer
@@ -143,6 +147,7 @@ def ecu_process(
     use_async: bool | None = None,
     diagnostics: bool = True,
     report: Path | None = None,
+    keys: KeyRing | None = None,
 ) -> int:
     """Run ECU k on an OS-level bus until the plant stops; returns the exit code.
 
@@ -150,7 +155,8 @@ def ecu_process(
     whose socket waits resolve µs where an event loop's timer resolves about 1 ms.
     The scenario's faults that this ECU carries out (its frames', its own crash or hang)
     are injected here (hil.faults.inject). `report`: write what the node counted and
-    injected there at the end, as JSON (`EcuReport`), for the launcher to merge.
+    injected there at the end, as JSON (`ecu_report`), for the launcher to merge.
+    `keys`: authenticated CAN FD frames (bus.secoc), as every node of the run has.
     """
     if use_async is None:
         use_async = mode is not Mode.REALTIME
@@ -163,11 +169,12 @@ def ecu_process(
     wanted = [layout.CONTROL_ID, layout.sensor_id(k)]
     wanted += [layout.state_id(j) for j in range(1, n + 1) if j != k]
     try:
-        bus = open_bus(bus_spec, can_filters=filters_for(wanted))
+        bus = open_bus(bus_spec, fd=keys is not None, can_filters=filters_for(wanted))
     except BusError as exc:
         print(f"hil ecu {k}: {exc}", file=sys.stderr)
         return 2
     network = Network(bus, codec, name=f"ECU{k}")
+    network.secoc = secoc_for(keys, codec)
     realtime = mode is Mode.REALTIME
     node = EcuNode(k, n, dt, scenario.build_controller(k - 1), network,
                    # lockstep on an OS-level bus: a lost neighbour frame is not waited for
@@ -179,7 +186,8 @@ def ecu_process(
     if scenario.faults:
         node_name = layout.ecu_node(k)
         try:
-            injector = FaultInjector(scenario.faults, n=n, dt=dt, codec=codec, node=node_name)
+            injector = FaultInjector(scenario.faults, n=n, dt=dt, codec=codec, node=node_name,
+                                     secured=keys is not None)
             injector.attach(plant=None, ecus=[node], networks={node_name: network})
         except FaultSetupError as exc:
             print(f"hil ecu {k}: {exc}", file=sys.stderr)
@@ -202,6 +210,13 @@ def ecu_process(
         if report is not None:
             write_json(report, ecu_report(node, injector))
     return 0
+
+
+def secoc_for(keys: KeyRing | None, codec: Codec) -> SecOc | None:
+    """A node's SecOC with the run's keys (its own freshness counters), or None."""
+    if keys is None:
+        return None
+    return SecOc(keys, {m.frame_id: m.data_id for m in codec.messages})
 
 
 def ecu_report_name(k: int) -> str:

@@ -23,6 +23,7 @@ from typing import Any
 
 from bus.factory import BusSpec
 from bus.layout import Mode
+from bus.secoc import KeyRing
 from hil.faults.inject import merge_summaries
 from hil.harness.nodes import (
     ECU_EXIT_PLANT_ABORTED,
@@ -63,11 +64,12 @@ def _plant_child(scenario: Scenario, bus: str | BusSpec, out: Path, kwargs: dict
 
 
 def _ecu_child(k: int, scenario: Scenario, bus: str | BusSpec, mode: Mode,
-               diagnostics: bool, report: Path) -> None:
+               diagnostics: bool, report: Path, keys: KeyRing | None) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    code = ecu_process(k, scenario, bus, mode=mode, diagnostics=diagnostics, report=report)
+    code = ecu_process(k, scenario, bus, mode=mode, diagnostics=diagnostics, report=report,
+                       keys=keys)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
@@ -112,13 +114,16 @@ def launch(
     diagnostics: bool = True,
     c_ecus: tuple[int, ...] = (),
     c_program: Path | None = None,
+    keys: KeyRing | None = None,
 ) -> LaunchResult:
     """Fork the plant and the ECUs (except `external`), supervise them to the end.
-    The ECUs in `c_ecus` run the C ECU program `c_program` instead (hil.harness.programs)."""
+    The ECUs in `c_ecus` run the C ECU program `c_program` instead (hil.harness.programs).
+    `keys`: every node sends and accepts authenticated CAN FD frames (bus.secoc); the
+    children get them by the fork, nothing is written."""
     ctx = mp.get_context("fork")
     out.mkdir(parents=True, exist_ok=True)
     kwargs = dict(plant_kwargs or {})
-    kwargs.update(mode=mode, external=external, show_progress=show_progress)
+    kwargs.update(mode=mode, external=external, show_progress=show_progress, keys=keys)
     procs: dict[str, mp.process.BaseProcess | ProgramNode] = {}
     for k in range(1, scenario.n + 1):
         if k in external:
@@ -129,7 +134,7 @@ def launch(
             continue
         procs[f"ECU{k}"] = ctx.Process(target=_ecu_child,
                                        args=(k, scenario, bus, mode, diagnostics,
-                                             out / ecu_report_name(k)),
+                                             out / ecu_report_name(k), keys),
                                        name=f"hil-ecu{k}", daemon=False)
     procs["PLANT"] = ctx.Process(target=_plant_child, args=(scenario, bus, out, kwargs),
                                  name="hil-plant", daemon=False)
