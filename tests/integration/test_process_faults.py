@@ -216,3 +216,43 @@ def test_every_ecu_stops_at_the_end_even_after_a_lost_control_frame(tmp_path: Pa
     assert code == 0 and ecu_codes == {k: 0 for k in range(1, 7)}, stats["error"]
     refused = [stats["faults"]["receivers"][f"ECU{k}"]["0x010"] for k in (1, 2, 3, 5, 6)]
     assert all(r["out_of_sequence"] == 1 for r in refused), refused
+
+
+def test_in_real_time_a_crashed_ecu_process_is_on_the_fallback_within_three_cycles(
+        tmp_path: Path) -> None:
+    """The same crash with every node paced by the wall clock (the blocking ECU driver,
+    deadlines, held commands), at 20 ms cycles so that seven threads keep time here."""
+    from importlib import resources
+
+    from bus.layout import Mode
+
+    text = (resources.files("hil.scenario") / "builtin" / "case1.toml").read_text()
+    for old, new in (("dt = 0.001 ", "dt = 0.02  "), ("alpha1 = 120.0", "alpha1 = 2.0"),
+                     ("alpha2 = 100.0", "alpha2 = 1.0"), ("k = 36.0", "k = 2.0"),
+                     ("kd = 50.0", "kd = 5.0")):
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "slow.toml"
+    path.write_text(text + "\n[controller.terms]\npotential = false\ncompensation = false\n")
+    scenario = load_scenario(path).with_end(1.0)
+    scenario = dataclasses.replace(scenario, faults=(
+        fault_from_option("crash:ECU4,start=0.2,duration=0.2", scenario, 0),))
+    out = tmp_path / "run"
+    bus = f"virtual:realtime-{uuid.uuid4().hex}"
+    codes: dict[int, int] = {}
+    threads = [threading.Thread(target=lambda k=k: codes.__setitem__(k, ecu_process(
+        k, scenario, bus, mode=Mode.REALTIME, idle_timeout=20.0,
+        report=out / ecu_report_name(k))), daemon=True) for k in range(1, 7)]
+    for thread in threads:
+        thread.start()
+    code, _, _ = plant_process(scenario, bus, out, figures=False, mode=Mode.REALTIME)
+    for thread in threads:
+        thread.join(30.0)
+    merge_ecu_reports(out)
+    stats = json.loads((out / "bus_stats.json").read_text())
+    assert code == 0 and codes == {k: 0 for k in range(1, 7)}, stats["error"]
+    fallbacks = stats["faults"]["fallbacks"]
+    four = [f for f in fallbacks if f["carriage"] == 4]
+    assert four and 10 <= four[0]["start_cycle"] <= 12, fallbacks  # crashed in cycle 10
+    assert four[0]["end_cycle"] is not None
+    assert stats["timing"]["deadline_misses"]["ECU4"] >= 3
