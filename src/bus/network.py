@@ -97,8 +97,9 @@ class Network:
         self.sent = 0
         self.received = 0
         self.tx_filter: Callable[[Frame], Iterable[Frame]] | None = None
-        #: called with every received frame before anything else (a node process's fault
-        #: injector reads the cycle from it: hil.faults.inject.FaultInjector.sensor_clock)
+        #: called with every received frame of a subscribed ID (after the SecOC check,
+        #: before E2E and the subscribers): a node process's fault injector reads the
+        #: cycle from it (hil.faults.inject.FaultInjector.sensor_clock)
         self.rx_hook: Callable[[can.Message], None] | None = None
         #: bus.secoc.SecOc: send authenticated CAN FD frames, accept only authentic ones
         self.secoc: Any = None
@@ -186,8 +187,6 @@ class Network:
         self._dispatch(msg)
 
     def _dispatch(self, msg: can.Message) -> None:
-        if self.rx_hook is not None:
-            self.rx_hook(msg)
         if self.capture is not None:
             self.capture.write(msg)
         if self.capture_echo and not msg.is_rx:
@@ -214,6 +213,8 @@ class Network:
                 return
             make = getattr(type(msg), "make", Frame.make)  # keep the class (InjectedFrame)
             msg = make(frame_id, pdu, msg.timestamp, channel=self._channel, is_rx=True)
+        if self.rx_hook is not None:
+            self.rx_hook(msg)
         self._deliver(msg)
 
     def _deliver(self, msg: can.Message) -> None:

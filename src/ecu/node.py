@@ -234,10 +234,14 @@ class EcuNode:
         self._set_deadline()
 
     def _on_control(self, decoded: Decoded, msg: can.Message) -> None:
-        if self.crashed or self.finished or not self._control.check(decoded, msg):
+        if self.finished or not self._control.check(decoded, msg):
             return
         values = decoded.values
         run_state = RunState(values["RunState"])
+        if self.crashed:  # the injector's crash: only the run's end reaches its process,
+            if run_state in (RunState.STOPPED, RunState.ABORTED):  # as power-off would
+                self.finished = True
+            return
         if _RUN_ORDER[run_state] < _RUN_ORDER[self.run_state]:
             return  # a run state only moves forward: an old or replayed frame
         if run_state in (RunState.STARTING, RunState.RUNNING):

@@ -554,9 +554,17 @@ class PlantNode:
         """The last run state, twice: an event stream refuses the first frame after a lost
         one and re-synchronises on it (bus.stream, EVENT), so after a lost PLANT_Control
         one STOPPED would leave every ECU running until its idle timeout. The second
-        frame costs nothing where the first got through (a run state only moves on)."""
-        self.send_control(run_state, cycle)
-        self.send_control(run_state, cycle, run_info=False)
+        frame costs nothing where the first got through (a run state only moves on).
+        Both bypass a fault injector's filter: ending the run is the harness's, not part
+        of the experiment (a plant silent to the end would otherwise leave every ECU
+        process running until its idle timeout)."""
+        network = self.network
+        tx_filter, network.tx_filter = network.tx_filter, None
+        try:
+            self.send_control(run_state, cycle)
+            self.send_control(run_state, cycle, run_info=False)
+        finally:
+            network.tx_filter = tx_filter
 
     def abort(self) -> None:
         """Tell every ECU the run is over because of an error (best effort)."""

@@ -158,8 +158,31 @@ def test_an_ecu_process_refuses_a_fault_of_the_bus_itself(capsys) -> None:
     assert "bus_off needs the timed bus" in capsys.readouterr().err
 
 
-def test_the_processes_summaries_add_up_and_the_sensor_clock_unwraps_the_cycle() -> None:
+def sensor_frame(codec, k: int, cycle: int) -> can.Message:
     from bus import layout
+
+    data = codec.encode(f"PLANT_Sensor_{k}", {"Cycle": cycle % 128, "AdhesionLimited": 0,
+                                             "Velocity": 10.0, "Position": 1.0})
+    return can.Message(arbitration_id=layout.sensor_id(k), data=data, is_extended_id=False)
+
+
+class FakeEcu:
+    """What the injector calls on a node (hil.faults.inject._node_fault)."""
+
+    def __init__(self, k: int) -> None:
+        self.k, self.calls, self.muted = k, [], False
+
+    def crash(self) -> None:
+        self.calls.append("crash")
+
+    def hang(self) -> None:
+        self.calls.append("hang")
+
+    def restart(self) -> None:
+        self.calls.append("restart")
+
+
+def test_the_processes_summaries_add_up() -> None:
     from bus.codec import Codec
     from hil.faults.inject import FaultInjector, merge_summaries
 
@@ -169,18 +192,97 @@ def test_the_processes_summaries_add_up_and_the_sensor_clock_unwraps_the_cycle()
              for node in ("PLANT", "ECU3")]
     parts[1][0]["affected"] = 7
     assert [e["affected"] for e in merge_summaries(parts)] == [7, 0]
+
+
+def test_the_sensor_clock_unwraps_skips_no_cycle_and_ignores_bad_frames() -> None:
+    """Three wraps of the 7-bit Cycle; the sensor frames of a crash's first and of its
+    window's end lost (the crash and the restart still happen, once each); a replay, a
+    repeat, a frame with a flipped bit and random payloads do not move the clock."""
+    import random
+
+    from bus.codec import Codec
+    from bus.network import Network
+    from hil.faults.inject import FaultInjector
+
+    scenario = with_faults("case1", "crash:ECU5,start=0.2,duration=0.05")
+    codec = Codec.for_carriages(6)
     injector = FaultInjector(scenario.faults, n=6, dt=0.001, codec=codec, node="ECU5")
+    ecu = FakeEcu(5)
+    bus = can.interface.Bus(interface="virtual", channel=f"clock-{uuid.uuid4().hex}")
+    try:
+        injector.attach(plant=None, ecus=[ecu], networks={"ECU5": Network(bus, codec)})
+    finally:
+        bus.shutdown()
     hook = injector.sensor_clock(5)
     sender = Codec.for_carriages(6)
-    bits = codec.cycle_bits(layout.sensor_id(5))
-    assert bits is not None
-    seen = []
-    for k in [*range(0, 3 * (1 << bits)), 3 * (1 << bits) - 4]:  # wraps, then a replay
-        data = sender.encode("PLANT_Sensor_5", {"Cycle": k % (1 << bits), "AdhesionLimited": 0,
-                                                "Velocity": 10.0, "Position": 1.0})
-        hook(can.Message(arbitration_id=layout.sensor_id(5), data=data, is_extended_id=False))
-        seen.append(injector.cycle)
-    assert seen == [*range(0, 3 * (1 << bits)), 3 * (1 << bits) - 1]
+    rng = random.Random(1)
+    for k in range(0, 400):
+        if k in (200, 250):
+            continue  # lost: the crash's first cycle, the first after its window
+        hook(sensor_frame(sender, 5, k))
+        assert injector.cycle == k
+        if k % 37 == 0:
+            hook(sensor_frame(Codec.for_carriages(6), 5, k - 3))  # a replay: old Cycle
+            bad = bytearray(sensor_frame(Codec.for_carriages(6), 5, k + 5).data)
+            bad[1] ^= 0x08
+            hook(can.Message(arbitration_id=0x104, data=bad, is_extended_id=False))
+            hook(can.Message(arbitration_id=0x104, data=rng.randbytes(8),
+                             is_extended_id=False))
+            assert injector.cycle == k
+    assert ecu.calls == ["crash", "restart"]
+
+
+def test_a_sensor_gap_the_ecus_clocks_cannot_span_is_refused() -> None:
+    from hil.faults.inject import FaultSetupError, check_windows
+
+    ok = with_faults("case1", "plant_silence:PLANT,start=0.1,duration=0.05",
+                     "crash:ECU2,start=0.2,duration=0.01")
+    check_windows(ok.faults, ok.dt)
+    long_gap = with_faults("case1", "drop:PLANT_Sensor_3,start=0.1,duration=0.08",
+                           "crash:ECU2,start=0.2,duration=0.01")
+    with pytest.raises(FaultSetupError, match="more than 63 cycles"):
+        check_windows(long_gap.faults, long_gap.dt)
+    check_windows(long_gap.faults[:1], long_gap.dt)  # no ECU-side fault after it: fine
+
+
+def test_merging_survives_a_missing_or_half_written_file(tmp_path: Path, capsys) -> None:
+    (tmp_path / "ecu-report-1.json").write_text(json.dumps({
+        "node": "ECU1", "counters": {"computed": 3}, "receivers": {}, "neighbour_drops": 0,
+        "injected": [], "injections": []}))
+    (tmp_path / "ecu-report-2.json").write_text('{"node": "ECU2", "coun')
+    (tmp_path / "bus_stats.json").write_text('{"ecus": {}, "faults": nul')
+    (tmp_path / "metrics.json").write_text(json.dumps({"extra": {"ecus": {}}}))
+    merge_ecu_reports(tmp_path)
+    err = capsys.readouterr().err
+    assert "ecu-report-2.json not merged" in err and "bus_stats.json" in err
+    assert json.loads((tmp_path / "metrics.json").read_text())["extra"]["ecus"] == {
+        "ECU1": {"computed": 3}}
+
+
+def test_no_duration_crash_or_silence_still_lets_every_ecu_process_stop(
+        tmp_path: Path) -> None:
+    """A crash to the end of the run (the README's example has no duration) and a silent
+    plant to the end: the run's end still reaches every ECU process (the final STOPPED
+    bypasses the injector; a crashed node still hears the run end), none is killed."""
+    for i, texts in enumerate((("crash:ECU3,start=0.1",),
+                               ("plant_silence:PLANT,start=0.25",))):
+        code, ecu_codes, _ = run_as_processes(with_faults("case1", *texts),
+                                                  tmp_path / f"run{i}")
+        assert code == 0 and ecu_codes == {k: 0 for k in range(1, 7)}, (texts, ecu_codes)
+
+
+def test_the_plant_does_not_wait_for_an_ecu_whose_sensor_frame_it_kept_back(
+        tmp_path: Path) -> None:
+    """PLANT_Sensor_2 dropped for 5 cycles, then PLANT_Sensor_5 repeated and dropped in
+    the same cycles (its copies still reach ECU5, which answers): no command timeout."""
+    texts = ("drop:PLANT_Sensor_2,start=0.1,duration=0.005",
+             "repeat:PLANT_Sensor_5,start=0.2,duration=0.005",
+             "drop:PLANT_Sensor_5,start=0.2,duration=0.005")
+    code, _, stats = run_as_processes(with_faults("case1", *texts), tmp_path / "run")
+    assert code == 0, stats["error"]
+    assert stats["faults"]["lockstep_timeouts"] == []
+    assert [f["carriage"] for f in stats["faults"]["fallbacks"]] == [2]
+    assert stats["ecus"]["ECU5"]["computed"] == 300
 
 
 def test_with_authentication_a_forged_command_is_refused_by_the_plant_process(

@@ -26,7 +26,7 @@ from hil.commands.common import (
     scenario_from_args,
     written,
 )
-from hil.commands.run import add_bus_args, check_capture, check_timeouts
+from hil.commands.run import add_bus_args, check_capture, check_process_faults, check_timeouts
 from hil.harness.nodes import plant_process
 from hil.results.busreport import BusRunReport, format_bus_table
 from hil.results.metrics import Metrics
@@ -70,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--external-ecu {k}: {scenario.name} has carriages "
                              f"1..{scenario.n}")
     bus = bus_of(args, "hil plant", joinable=True)
+    # the scenario's faults: the plant's here, each ECU's in its `hil ecu` process
+    check_process_faults(scenario, set(), bus.spec.interface)
     out = Path(args.out) if args.out else default_out(scenario, f"plant-{args.mode}")
     clear_run_dir(out)
     open_bus(bus.spec).shutdown()  # a bus that does not open: say so here, on stderr

@@ -185,8 +185,12 @@ def check_capture(args: argparse.Namespace) -> None:
 def check_process_faults(scenario: Scenario, foreign: set[int], interface: str) -> None:
     """Every fault of a run on an OS-level bus must have a process of ours to carry it
     out (hil.faults.inject.carrier): not the bus itself, not an ECU we do not run."""
-    from hil.faults.inject import carrier
+    from hil.faults.inject import FaultSetupError, carrier, check_windows
 
+    try:
+        check_windows(scenario.faults, scenario.dt)
+    except FaultSetupError as error:
+        raise UsageError(str(error)) from error
     for spec in scenario.faults:
         node = carrier(spec)
         if node is None:

@@ -161,11 +161,13 @@ class FaultInjector:
         self.log: list[Injection] = []
         self._active = [self._activate(s) for s in self.specs]
         self._running = [a for a in self._active if node is None or carrier(a.spec) == node]
-        for spec in self.specs:
-            if node is not None and carrier(spec) is None:
-                raise FaultSetupError(
-                    f"fault {spec.label()}: {spec.kind} needs the timed bus (simcan with a "
-                    "bitrate): a bus of node processes has no bit errors to inject")
+        if node is not None:
+            for spec in self.specs:
+                if carrier(spec) is None:
+                    raise FaultSetupError(
+                        f"fault {spec.label()}: {spec.kind} needs the timed bus (simcan with "
+                        "a bitrate): a bus of node processes has no bit errors to inject")
+            check_windows(self.specs, dt)
         self._filters: dict[str, list[_Active]] = {}  # sender node -> its frame faults
         self._networks: Mapping[str, Network] = {}
         self._ecus: dict[str, EcuNode] = {}
@@ -240,30 +242,38 @@ class FaultInjector:
             plant.on_cycle = self.on_cycle
 
     def sensor_clock(self, k: int) -> Callable[[can.Message], None]:
-        """An ECU process's clock (a `Network.rx_hook`): cycle c starts when ECU k's
-        sensor frame of cycle c arrives, before the node handles it, as the plant's
-        `on_cycle(c)` comes before it sends that frame. The frame's Cycle counts modulo
-        2^bits; a frame that is not newer (a repeat, a replay) does not move the clock."""
+        """An ECU process's clock (a `Network.rx_hook`, called after the SecOC check and
+        before E2E): cycle c starts when ECU k's sensor frame of cycle c arrives, before
+        the node handles it, as the plant's `on_cycle(c)` comes before it sends that frame.
+        Only a frame with a good E2E CRC moves it (a corrupted or babbled frame does not),
+        and only forward: the Cycle counts modulo 2^bits, so a frame up to 2^(bits-1) - 1
+        cycles ahead is taken as new and one that is not newer (a repeat, a replay) is
+        ignored. Cycles skipped by a lost sensor frame are started one by one, so a node
+        fault's first or last cycle is never passed over. The limit: a gap of 2^(bits-1)
+        sensor frames or more cannot be told from a shorter one (`check_windows`)."""
         frame_id = layout.sensor_id(k)
         message = self.codec.message(frame_id)
         modulo = 1 << (self.codec.cycle_bits(frame_id) or 8)
+        crc_state = data_id_state(message.data_id)
 
         def hook(msg: can.Message) -> None:
             if msg.arbitration_id != frame_id or len(msg.data) < 8:
                 return
+            x = int.from_bytes(msg.data[:8], "little")
+            if crc_of_payload(crc_state, x & ~0xFF) != x & 0xFF:
+                return  # a corrupted or forged frame: the node's E2E check refuses it
             try:
-                raw = int(message.decode_payload(int.from_bytes(msg.data[:8], "little"))
-                          ["Cycle"])
+                raw = int(message.decode_payload(x)["Cycle"])
             except (KeyError, ValueError, DecodeError):
                 return  # undecodable: the receivers will say so
             if self.cycle < 0:
-                cycle = raw
-            else:
-                ahead = (raw - self.cycle) % modulo
-                if ahead == 0 or ahead > modulo // 2:
-                    return
-                cycle = self.cycle + ahead
-            self.on_cycle(cycle)
+                self.on_cycle(raw)
+                return
+            ahead = (raw - self.cycle) % modulo
+            if ahead == 0 or ahead >= modulo // 2:
+                return
+            for cycle in range(self.cycle + 1, self.cycle + ahead + 1):
+                self.on_cycle(cycle)
 
         return hook
 
@@ -335,6 +345,7 @@ class FaultInjector:
             if not rules:
                 return (frame,)
             frames: list[Frame] = [frame]
+            broken: set[bytes] = set()  # payloads no receiver accepts (CRC or MAC wrong)
             for a in rules:
                 if not a.active(cycle) or not frames:
                     continue
@@ -343,16 +354,18 @@ class FaultInjector:
                 if (a.seen - 1) % every or not a.room():
                     continue
                 frames = self._apply(a, network, frames)
-                if a.spec.kind in ("drop", "delay") or (
-                        a.spec.kind == "corrupt" and not a.spec.option("repair_crc")):
-                    self._unsent(frame.arbitration_id)
+                if a.spec.kind == "corrupt" and (self.secured
+                                                 or not a.spec.option("repair_crc")):
+                    broken.add(bytes(frames[0].data))
+            if all(bytes(f.data) in broken for f in frames):  # none left, or none usable
+                self._unsent(frame.arbitration_id)
             return frames
 
         return tx_filter
 
     def _unsent(self, frame_id: int) -> None:
         """Note a sensor frame of this cycle that no ECU will accept (removed, held back,
-        its CRC broken): that ECU cannot answer the cycle."""
+        its CRC or MAC broken): that ECU cannot answer the cycle."""
         if layout.SENSOR_BASE <= frame_id < layout.STATE_BASE:
             carriage = frame_id - layout.SENSOR_BASE + 1
             self._unsent_sensors.setdefault(self.cycle, set()).add(carriage)
@@ -548,6 +561,29 @@ class FaultInjector:
         """Per spec: what it was and how many frames or actions it affected."""
         return [{**a.spec.to_json(), "first_cycle": a.first, "last_cycle": a.last,
                  "affected": a.affected} for a in self._active]
+
+
+#: Sensor frames an ECU process's clock can miss in a row (its 7-bit Cycle: half the span).
+MAX_SENSOR_GAP = (1 << (layout.SENSOR_CYCLE_BITS - 1)) - 1
+
+
+def check_windows(specs: Sequence[FaultSpec], dt: float) -> None:
+    """Refuse, for a run of node processes, a sensor-frame gap that the ECU processes'
+    clocks cannot span (`sensor_clock`) when a fault of an ECU process comes after it:
+    its window would be counted from the wrong cycle. FaultSetupError names both."""
+    gaps = [s for s in specs if s.kind == "plant_silence" or (
+        s.kind in ("drop", "delay", "corrupt") and s.target.startswith("PLANT_Sensor_"))]
+    for gap in gaps:
+        if gap.duration is not None and gap.duration / dt < MAX_SENSOR_GAP + 0.5:
+            continue
+        later = [s for s in specs if (carrier(s) or "").startswith("ECU")
+                 and s.start >= gap.start and s is not gap]
+        if later:
+            raise FaultSetupError(
+                f"fault {gap.label()} keeps sensor frames back for more than "
+                f"{MAX_SENSOR_GAP} cycles, and {later[0].label()} comes after it in an ECU's "
+                "process, which counts cycles from its sensor frames' 7-bit Cycle: shorten "
+                "the gap, or use the embedded bus")
 
 
 def merge_summaries(summaries: Sequence[Sequence[Mapping[str, Any]]]) -> list[dict[str, Any]]:

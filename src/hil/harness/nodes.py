@@ -208,7 +208,10 @@ def ecu_process(
     finally:
         network.close()
         if report is not None:
-            write_json(report, ecu_report(node, injector))
+            try:
+                write_json(report, ecu_report(node, injector))
+            except OSError as exc:
+                print(f"hil ecu {k}: could not write {report}: {exc}", file=sys.stderr)
     return 0
 
 

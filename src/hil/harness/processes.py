@@ -171,20 +171,30 @@ def merge_ecu_reports(out: Path) -> None:
             print(f"hil run: {path.name} not merged: {exc}", file=sys.stderr)
     if not reports:
         return
-    stats_path, metrics_path = out / "bus_stats.json", out / "metrics.json"
-    if stats_path.exists():
-        write_json(stats_path, _with_ecus(strict_loads(stats_path.read_text()), reports))
-    if metrics_path.exists():
-        metrics = strict_loads(metrics_path.read_text())
-        if isinstance(metrics.get("extra"), dict):
-            metrics["extra"] = _with_ecus(metrics["extra"], reports)
-            write_json(metrics_path, metrics)
+    for name in ("bus_stats.json", "metrics.json"):
+        path = out / name
+        if not path.exists():
+            continue
+        try:
+            data = strict_loads(path.read_text(encoding="utf-8"))
+            target = data if name == "bus_stats.json" else data.get("extra")
+            if not isinstance(target, dict):
+                continue
+            _with_ecus(target, reports)
+            write_json(path, data)
+        except (OSError, ValueError, KeyError, TypeError) as exc:  # a plant killed mid-write
+            print(f"hil run: the ECUs' reports not merged into {path}: {exc}",
+                  file=sys.stderr)
 
 
 def _with_ecus(stats: dict[str, Any], reports: list[dict[str, Any]]) -> dict[str, Any]:
     stats["ecus"] = {**stats.get("ecus", {}), **{r["node"]: r["counters"] for r in reports}}
     faults = stats.get("faults")
     if faults:
+        missing = sorted(set(f"ECU{k}" for k in range(1, len(faults["force_limits_n"]) + 1))
+                         - {r["node"] for r in reports})
+        if missing:  # an ECU killed, external, or the C program: its injections unknown
+            faults["reports_missing"] = missing
         faults["injected"] = merge_summaries(
             [faults["injected"], *(r["injected"] for r in reports if r["injected"])])
         faults["injections"] = sorted(
