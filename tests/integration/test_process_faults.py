@@ -140,7 +140,8 @@ def test_a_silent_plant_process_is_not_waited_for(tmp_path: Path) -> None:
     (["--fault", "bit_errors:ECU3,start=0.1"], "needs the timed bus"),
     (["--fault", "drop:ECU_State_3,start=0.1", "--external-ecu", "3"],
      "ECU3 is not a Python node of this run"),
-    (["--auth", "--external-ecu", "3"], "every node must hold the run's keys"),
+    (["--auth", "--external-ecu", "3"], "the external ECU needs the run's keys"),
+    (["--keys", "no-such-keys.toml"], "no-such-keys.toml"),
 ])
 def test_faults_an_os_level_bus_cannot_carry_out_are_refused_before_anything_starts(
         tmp_path: Path, extra: list[str], says: str) -> None:

@@ -279,3 +279,32 @@ def test_authenticated_frames_over_vcan_refuse_a_forged_command(vcan_host, vcan_
     with can.LogReader(str(out / "capture.log")) as reader:
         frames = list(reader)
     assert frames and all(m.is_fd and len(m.data) == 16 for m in frames)
+
+
+def test_a_key_file_lets_an_external_ecu_join_an_authenticated_run(vcan_host,
+                                                                   vcan_workdir: Path,
+                                                                   tmp_path: Path):
+    """`hil run --keys FILE --external-ecu 3` and `hil ecu 3 --keys FILE`: the node started
+    elsewhere signs and checks with the same keys; the trace is the embedded run's."""
+    from bus.secoc import KeyRing
+
+    keys = vcan_workdir / "keys.toml"
+    keys.write_text(KeyRing.for_train(6).dumps())
+    out = vcan_workdir / "run"
+    script = f"""
+        {hil_cmd("run", "case1", "--end", "0.05", "--bus", "socketcan:vcan0",
+                 "--keys", str(keys), "--external-ecu", "3", "--out", str(out),
+                 "--no-figures")} > hil.out 2> hil.err &
+        HIL=$!
+        {hil_cmd("ecu", "3", "case1", "--bus", "socketcan:vcan0", "--keys", str(keys))} \
+            > ecu.out 2> ecu.err
+        ECU=$?
+        wait $HIL
+        echo "hil=$? ecu=$ECU"
+    """
+    res = run_script(vcan_host, vcan_workdir, script)
+    assert "hil=0 ecu=0" in res.stdout, (res.stdout, (vcan_workdir / "hil.err").read_text(),
+                                        (vcan_workdir / "ecu.err").read_text())
+    assert (out / "trace.csv").read_text() == embedded_trace(tmp_path, "case1", "--end", "0.05")
+    with can.LogReader(str(out / "capture.log")) as reader:
+        assert all(m.is_fd and len(m.data) == 16 for m in reader)

@@ -25,6 +25,10 @@ class UsageError(InputError, ValueError):
     """An option or a combination of options this command cannot use (exit code 2)."""
 
 
+#: `--keys FILE` of the node commands (hil plant, hil ecu): the same file as hil run's.
+KEYS_FILE_HELP = ("SecOC key file shared by every node of the run (TOML [keys] NODE = "
+                  "\"32 hex digits\"): authenticated CAN FD frames, as hil run --keys FILE")
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0 (NaN, inf, 0, negatives are usage errors)."""
     try:

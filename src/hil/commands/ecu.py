@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 
 from bus.layout import Mode
+from bus.secoc import KeyRing
 from hil.commands.common import (
+    KEYS_FILE_HELP,
     UsageError,
     add_bus_choice,
     add_output_args,
@@ -46,6 +48,7 @@ def add_subparser(subparsers) -> None:
                    help="stop with an error if the plant does not start the run in this "
                         "time (default %(default)g)")
     p.add_argument("--no-diag", action="store_true", help="send no ECU_Diag frames")
+    p.add_argument("--keys", metavar="FILE", help=KEYS_FILE_HELP)
     p.add_argument("--driver", choices=["auto", "asyncio", "blocking"], default="auto",
                    help="auto: asyncio in lockstep; in realtime the blocking driver, whose "
                         "waits resolve µs (an event loop's timer resolves ~1 ms)")
@@ -70,10 +73,11 @@ def run(args: argparse.Namespace) -> int:
                              f"{getattr(args, name):g}")
     bus = bus_of(args, f"hil ecu {args.k}", joinable=True)
     mode = Mode.REALTIME if args.mode == "realtime" else Mode.LOCKSTEP
+    keys = KeyRing.load(args.keys) if args.keys else None
     code = ecu_process(args.k, scenario, bus.spec, mode=mode, idle_timeout=args.idle_timeout,
                        startup_timeout=args.startup_timeout,
                        use_async=None if args.driver == "auto" else args.driver == "asyncio",
-                       diagnostics=not args.no_diag)
+                       diagnostics=not args.no_diag, keys=keys)
     if args.json:
         print(json_text(result_json(args.k, str(bus.spec), bus.source, code)))
     return code

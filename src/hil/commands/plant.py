@@ -12,7 +12,9 @@ from pathlib import Path
 
 from bus.factory import open_bus
 from bus.layout import DEFAULT_BITRATE, Mode
+from bus.secoc import KeyRing
 from hil.commands.common import (
+    KEYS_FILE_HELP,
     UsageError,
     add_output_args,
     add_scenario_args,
@@ -48,6 +50,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--startup-timeout", type=positive_float, default=60.0, metavar="SECONDS",
                    help="stop with an error if not every ECU is READY in this time "
                         "(default %(default)g)")
+    p.add_argument("--keys", metavar="FILE", help=KEYS_FILE_HELP)
     add_output_args(p)
     p.set_defaults(func=run)
 
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     # the scenario's faults: the plant's here, each ECU's in its `hil ecu` process
     check_process_faults(scenario, set(), bus.spec.interface)
     out = Path(args.out) if args.out else default_out(scenario, f"plant-{args.mode}")
+    keys = KeyRing.load(args.keys) if args.keys else None
     clear_run_dir(out)
     open_bus(bus.spec).shutdown()  # a bus that does not open: say so here, on stderr
     code, metrics, report = plant_process(
@@ -83,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         capture_name=args.capture, expect_diag=not args.no_diag,
         progress=progress_bar(args, f"plant {scenario.name}"),
         figure_progress=progress_bar(args, "figures"),
-        note=lambda text: note(args, f"plant: {text}"))
+        note=lambda text: note(args, f"plant: {text}"), keys=keys)
     emit(args, lambda: (format_table(metrics) if metrics is not None
                         else "no cycle completed: no metrics") + "\n" + format_bus_table(report),
          lambda: result_json(out, str(bus.spec), bus.source, code, metrics, report))

@@ -258,16 +258,20 @@ def run(args: argparse.Namespace) -> int:
         elif spec.options:
             raise UsageError(f"bus {spec}: the embedded virtual bus takes no options "
                              f"(got {', '.join(spec.options)})")
-    if not embedded and (args.auth or args.keys) and (c_ecus or args.external_ecu):
+    if not embedded and (args.auth or args.keys) and c_ecus:
         raise UsageError("--auth: every node must hold the run's keys, and the C ECU "
-                         "(--c-ecu) has no SecOC, an external ECU (--external-ecu) no keys "
-                         "from this run: leave them out, or run without --auth")
+                         "(--c-ecu) has no SecOC: leave it out, or run without --auth")
+    if not embedded and args.auth and not args.keys and args.external_ecu:
+        raise UsageError("--auth with --external-ecu: the external ECU needs the run's keys; "
+                         "write a key file and give it to both (--keys FILE here, "
+                         "hil ecu K ... --keys FILE there)")
     if not embedded:
         check_process_faults(scenario, set(args.external_ecu) | set(c_ecus), spec.interface)
+    keys = keys_from_args(args, scenario.n)  # a bad key file fails before the run directory
     clear_run_dir(out)
     if embedded:
         return _run_embedded(scenario, out, mode, args, bus, timed=options,
-                             keys=keys_from_args(args, scenario.n) if timed else None)
+                             keys=keys if timed else None)
     from bus.factory import open_bus
     from hil.harness.processes import launch  # forks; only needed here
 
@@ -284,7 +288,7 @@ def run(args: argparse.Namespace) -> int:
                                   "expect_diag": not args.no_diag},
                     diagnostics=not args.no_diag, c_ecus=c_ecus, c_program=c_program,
                     show_progress=not quiet and sys.stderr.isatty(),
-                    keys=keys_from_args(args, scenario.n))
+                    keys=keys)
     reason = None if result.status == "ok" else result.reason
     emit(args, lambda: _results_table(out),
          lambda: result_json(out, bus, result.exit_code, reason))
