@@ -46,11 +46,15 @@ def run_script(vcan_host, workdir: Path, script: str, timeout: float = RUN_TIMEO
 
 @pytest.fixture(scope="module")
 def lockstep_run(vcan_host, vcan_shared_dir: Path):
-    """case 1, 0.1 s lockstep over vcan0 with `candump -L vcan0` running beside it."""
+    """case 1, 0.1 s lockstep over vcan0 with `candump -L vcan0` running beside it.
+
+    candump gets an 8 MiB socket receive buffer (-r): in a loaded TCG guest it fell
+    behind a cycle's burst of diagnostics and the kernel dropped 193 of 4 291 frames
+    (CI, 2026-12-18); -d would count such drops, the test asserts there are none."""
     work = vcan_shared_dir / "lockstep-case1"
     work.mkdir(exist_ok=True)
     script = f"""
-        candump -L vcan0 > candump.log &
+        candump -r 8388608 -L vcan0 > candump.log &
         DUMP=$!
         sleep 0.5
         {hil_cmd("run", "case1", "--end", "0.1", "--bus", "socketcan:vcan0",
