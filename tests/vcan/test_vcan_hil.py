@@ -140,20 +140,26 @@ def test_killed_ecu_stops_the_run_naming_it_and_leaves_nothing(vcan_host, vcan_w
     assert 0 < metrics["extra"]["completed_cycles"] < 20000
 
 
-def test_external_ecu_swaps_in_with_hil_ecu(vcan_host, vcan_workdir: Path, tmp_path):
-    out = vcan_workdir / "run"
+def run_beside_hil_ecu(vcan_host, workdir: Path, out: Path, *extra: str) -> None:
+    """`hil run case1 --end 0.05 --external-ecu 3` with `hil ecu 3 case1` started beside
+    it, both with `extra`; both must exit 0."""
     script = f"""
-        {hil_cmd("run", "case1", "--end", "0.05", "--bus", "socketcan:vcan0",
+        {hil_cmd("run", "case1", "--end", "0.05", "--bus", "socketcan:vcan0", *extra,
                  "--external-ecu", "3", "--out", str(out), "--no-figures")} > hil.out 2> hil.err &
         HIL=$!
-        {hil_cmd("ecu", "3", "case1", "--bus", "socketcan:vcan0")} > ecu.out 2> ecu.err
+        {hil_cmd("ecu", "3", "case1", "--bus", "socketcan:vcan0", *extra)} > ecu.out 2> ecu.err
         ECU=$?
         wait $HIL
         echo "hil=$? ecu=$ECU"
     """
-    res = run_script(vcan_host, vcan_workdir, script)
-    assert "hil=0 ecu=0" in res.stdout, (res.stdout, (vcan_workdir / "hil.err").read_text(),
-                                        (vcan_workdir / "ecu.err").read_text())
+    res = run_script(vcan_host, workdir, script)
+    assert "hil=0 ecu=0" in res.stdout, (res.stdout, (workdir / "hil.err").read_text(),
+                                        (workdir / "ecu.err").read_text())
+
+
+def test_external_ecu_swaps_in_with_hil_ecu(vcan_host, vcan_workdir: Path, tmp_path):
+    out = vcan_workdir / "run"
+    run_beside_hil_ecu(vcan_host, vcan_workdir, out)
     launch = json.loads((out / "launch.json").read_text())
     assert "ECU3" not in {c["name"] for c in launch["children"]}
     assert (out / "trace.csv").read_text() == embedded_trace(tmp_path, "case1", "--end", "0.05")
@@ -295,20 +301,7 @@ def test_a_key_file_lets_an_external_ecu_join_an_authenticated_run(vcan_host,
     keys = vcan_workdir / "keys.toml"
     keys.write_text(KeyRing.for_train(6).dumps())
     out = vcan_workdir / "run"
-    script = f"""
-        {hil_cmd("run", "case1", "--end", "0.05", "--bus", "socketcan:vcan0",
-                 "--keys", str(keys), "--external-ecu", "3", "--out", str(out),
-                 "--no-figures")} > hil.out 2> hil.err &
-        HIL=$!
-        {hil_cmd("ecu", "3", "case1", "--bus", "socketcan:vcan0", "--keys", str(keys))} \
-            > ecu.out 2> ecu.err
-        ECU=$?
-        wait $HIL
-        echo "hil=$? ecu=$ECU"
-    """
-    res = run_script(vcan_host, vcan_workdir, script)
-    assert "hil=0 ecu=0" in res.stdout, (res.stdout, (vcan_workdir / "hil.err").read_text(),
-                                        (vcan_workdir / "ecu.err").read_text())
+    run_beside_hil_ecu(vcan_host, vcan_workdir, out, "--keys", str(keys))
     assert (out / "trace.csv").read_text() == embedded_trace(tmp_path, "case1", "--end", "0.05")
     with can.LogReader(str(out / "capture.log")) as reader:
         assert all(m.is_fd and len(m.data) == 16 for m in reader)
