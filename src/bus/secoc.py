@@ -27,12 +27,16 @@ import secrets
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cryptography.hazmat.primitives.ciphers.algorithms import AES
 from cryptography.hazmat.primitives.cmac import CMAC
 
 from bus import layout
 from bus.errors import AuthenticationError, BusError, InputError
+
+if TYPE_CHECKING:
+    from bus.codec import Codec
 
 AUTHENTIC_LENGTH = 8
 FRESHNESS_BYTES = 2
@@ -117,6 +121,11 @@ def mac(key: bytes, data_id: int, pdu: bytes, freshness: int) -> bytes:
 class SecOc:
     """One node's SecOC: freshness counters of what it sends, newest freshness accepted
     per ID it receives, and the keys of the senders it trusts."""
+
+    @classmethod
+    def for_codec(cls, keys: KeyRing, codec: Codec) -> SecOc:
+        """One node's SecOC for the messages of `codec` (their E2E Data IDs)."""
+        return cls(keys, {m.frame_id: m.data_id for m in codec.messages})
 
     def __init__(self, keys: KeyRing, data_ids: Mapping[int, int]) -> None:
         """`data_ids`: frame ID -> E2E Data ID (also SecOC's Data ID here)."""

@@ -185,17 +185,14 @@ def check_capture(args: argparse.Namespace) -> None:
 def check_process_faults(scenario: Scenario, foreign: set[int], interface: str) -> None:
     """Every fault of a run on an OS-level bus must have a process of ours to carry it
     out (hil.faults.inject.carrier): not the bus itself, not an ECU we do not run."""
-    from hil.faults.inject import FaultSetupError, carrier, check_windows
+    from hil.faults.inject import FaultSetupError, carrier, check_node_processes
 
     try:
-        check_windows(scenario.faults, scenario.dt)
+        check_node_processes(scenario.faults, scenario.dt)
     except FaultSetupError as error:
-        raise UsageError(str(error)) from error
+        raise UsageError(f"{interface}: {error}") from error
     for spec in scenario.faults:
-        node = carrier(spec)
-        if node is None:
-            raise UsageError(f"fault {spec.label()}: {spec.kind} needs the timed bus "
-                             f"(simcan,bitrate=...); {interface} has no bit errors to inject")
+        node = carrier(spec) or ""
         if node.startswith("ECU") and int(node[3:]) in foreign:
             raise UsageError(f"fault {spec.label()}: {node} carries it out, and {node} is not "
                              "a Python node of this run (--external-ecu or --c-ecu): inject "

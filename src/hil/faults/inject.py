@@ -126,6 +126,8 @@ def _sender(name: str) -> str:
 
 #: Kinds an attacker node carries out (in a process harness: the plant's process).
 ATTACKER_KINDS = frozenset({"resequence", "insert", "masquerade", "babble"})
+#: Kinds that change a sender's own frames (its `Network.tx_filter`).
+SENDER_KINDS = frozenset({"drop", "delay", "corrupt", "repeat"})
 
 
 def carrier(spec: FaultSpec) -> str | None:
@@ -133,11 +135,11 @@ def carrier(spec: FaultSpec) -> str | None:
     the sender of the frames it changes, the ECU it stops, or PLANT for the attacker and
     the plant's silence; None for faults of the bus itself (bit errors, bus-off)."""
     kind = spec.kind
-    if kind in ("drop", "delay", "corrupt", "repeat"):
+    if kind in SENDER_KINDS:
         return _sender(spec.target)
     if kind in ATTACKER_KINDS or kind == "plant_silence":
         return layout.PLANT_NODE
-    if kind in ("crash", "hang", "restart"):
+    if kind in NODE_KINDS:
         return spec.target
     return None
 
@@ -162,12 +164,7 @@ class FaultInjector:
         self._active = [self._activate(s) for s in self.specs]
         self._running = [a for a in self._active if node is None or carrier(a.spec) == node]
         if node is not None:
-            for spec in self.specs:
-                if carrier(spec) is None:
-                    raise FaultSetupError(
-                        f"fault {spec.label()}: {spec.kind} needs the timed bus (simcan with "
-                        "a bitrate): a bus of node processes has no bit errors to inject")
-            check_windows(self.specs, dt)
+            check_node_processes(self.specs, dt)
         self._filters: dict[str, list[_Active]] = {}  # sender node -> its frame faults
         self._networks: Mapping[str, Network] = {}
         self._ecus: dict[str, EcuNode] = {}
@@ -225,7 +222,7 @@ class FaultInjector:
                 raise FaultSetupError(f"fault {active.spec.label()}: {active.spec.target} "
                                       "is not a node of this process")
             kind = active.spec.kind
-            if kind in ("drop", "delay", "corrupt", "repeat"):
+            if kind in SENDER_KINDS:
                 self._filters.setdefault(_sender(active.spec.target), []).append(active)
             elif kind == "plant_silence":
                 self._filters.setdefault(layout.PLANT_NODE, []).append(active)
@@ -305,7 +302,7 @@ class FaultInjector:
                     self._end(active)
                 continue
             kind = active.spec.kind
-            if kind in ("crash", "hang", "restart") and k == active.first:
+            if kind in NODE_KINDS and k == active.first:
                 self._node_fault(active)
             elif kind == "bit_errors" and k == active.first:
                 self._bit_errors(active, active.spec.option("count"))
@@ -565,6 +562,18 @@ class FaultInjector:
 
 #: Sensor frames an ECU process's clock can miss in a row (its 7-bit Cycle: half the span).
 MAX_SENSOR_GAP = (1 << (layout.SENSOR_CYCLE_BITS - 1)) - 1
+
+
+def check_node_processes(specs: Sequence[FaultSpec], dt: float) -> None:
+    """Refuse what a run of node processes cannot inject: a fault of the bus itself
+    (no process carries it out) or a window its ECUs' clocks cannot count
+    (`check_windows`); a FaultSetupError naming the fault."""
+    for spec in specs:
+        if carrier(spec) is None:
+            raise FaultSetupError(
+                f"fault {spec.label()}: {spec.kind} needs the timed bus (simcan with a "
+                "bitrate): a bus of node processes has no bit errors to inject")
+    check_windows(specs, dt)
 
 
 def check_windows(specs: Sequence[FaultSpec], dt: float) -> None:

@@ -92,7 +92,7 @@ def plant_process(
     try:
         bus = open_bus(bus_spec, fd=keys is not None, can_filters=filters_for(ecu_ids(n)))
         network = Network(bus, codec, capture=stats, name="PLANT")
-        network.secoc = secoc_for(keys, codec)
+        network.secoc = None if keys is None else SecOc.for_codec(keys, codec)
         plant, record = plant_for(scenario, network, trace, mode=mode,
                                   command_timeout=command_timeout,
                                   startup_timeout=startup_timeout, external=external)
@@ -174,7 +174,7 @@ def ecu_process(
         print(f"hil ecu {k}: {exc}", file=sys.stderr)
         return 2
     network = Network(bus, codec, name=f"ECU{k}")
-    network.secoc = secoc_for(keys, codec)
+    network.secoc = None if keys is None else SecOc.for_codec(keys, codec)
     realtime = mode is Mode.REALTIME
     node = EcuNode(k, n, dt, scenario.build_controller(k - 1), network,
                    # lockstep on an OS-level bus: a lost neighbour frame is not waited for
@@ -213,13 +213,6 @@ def ecu_process(
             except OSError as exc:
                 print(f"hil ecu {k}: could not write {report}: {exc}", file=sys.stderr)
     return 0
-
-
-def secoc_for(keys: KeyRing | None, codec: Codec) -> SecOc | None:
-    """A node's SecOC with the run's keys (its own freshness counters), or None."""
-    if keys is None:
-        return None
-    return SecOc(keys, {m.frame_id: m.data_id for m in codec.messages})
 
 
 def ecu_report_name(k: int) -> str:

@@ -32,6 +32,7 @@ from hil.harness.nodes import (
     plant_process,
 )
 from hil.harness.programs import ProgramNode, c_ecu_node
+from hil.results.faults import FaultReport
 from hil.results.jsonio import strict_loads, write_json
 from hil.results.progress import ProgressBar
 from hil.scenario import Scenario
@@ -205,9 +206,7 @@ def _with_ecus(stats: dict[str, Any], reports: list[dict[str, Any]]) -> dict[str
                 faults["receivers"][r["node"]] = r["receivers"]
             if r["neighbour_drops"]:
                 faults["neighbour_drops"][r["node"]] = r["neighbour_drops"]
-        faults["faults_seen"] = (sum(c for node in faults["receivers"].values()
-                                     for ids in node.values() for c in ids.values())
-                                 + len(faults["fallbacks"]))
+        faults["faults_seen"] = FaultReport.from_json(faults).faults_seen
     return stats
 
 

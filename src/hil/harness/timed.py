@@ -252,9 +252,8 @@ def run_timed(
                                   wait=lambda t: pump_until(t), **watched)
         keys = auth if isinstance(auth, KeyRing) else (KeyRing.for_train(n) if auth else None)
         if keys is not None:
-            data_ids = {m.frame_id: m.data_id for m in codec.messages}
             for net in networks:
-                net.secoc = SecOc(keys, data_ids)  # each node its own freshness
+                net.secoc = SecOc.for_codec(keys, codec)  # each node its own freshness
         injector = _injector(faults, scenario, codec, clock, plant, ecus, networks, medium,
                              channel, buses, secured=keys is not None)
         bind = getattr(monitor, "bind", None)  # a Recorder wants the clock and the cycle
