@@ -16,6 +16,7 @@ from pathlib import Path
 import can
 import pytest
 
+from bus.layout import Mode
 from bus.secoc import KeyRing
 from hil.harness.nodes import ecu_process, ecu_report_name, plant_process
 from hil.harness.processes import merge_ecu_reports
@@ -33,15 +34,15 @@ def with_faults(name: str, *texts: str, end: float = 0.3) -> Scenario:
         fault_from_option(text, scenario, i) for i, text in enumerate(texts)))
 
 
-def run_as_processes(scenario: Scenario, out: Path, keys: KeyRing | None = None
-                     ) -> tuple[int, dict[int, int], dict]:
+def run_as_processes(scenario: Scenario, out: Path, keys: KeyRing | None = None,
+                     mode: Mode = Mode.LOCKSTEP) -> tuple[int, dict[int, int], dict]:
     """The plant node process's code here, ECU k's in thread k; returns the plant's exit
     code, each ECU's, and the merged bus_stats.json."""
     bus = f"virtual:faults-{uuid.uuid4().hex}"
     codes: dict[int, int] = {}
 
     def ecu(k: int) -> None:
-        codes[k] = ecu_process(k, scenario, bus, idle_timeout=20.0,
+        codes[k] = ecu_process(k, scenario, bus, mode=mode, idle_timeout=20.0,
                                report=out / ecu_report_name(k), keys=keys)
 
     threads = [threading.Thread(target=ecu, args=(k,), daemon=True)
@@ -50,7 +51,7 @@ def run_as_processes(scenario: Scenario, out: Path, keys: KeyRing | None = None
         thread.start()
     # command_timeout > the 1 s an ECU waits for a lost neighbour before it goes on
     code, _, _ = plant_process(scenario, bus, out, figures=False, command_timeout=2.0,
-                               keys=keys)
+                               keys=keys, mode=mode)
     for thread in threads:
         thread.join(30.0)
     merge_ecu_reports(out)
@@ -327,8 +328,6 @@ def test_in_real_time_a_crashed_ecu_process_is_on_the_fallback_within_three_cycl
     deadlines, held commands), at 20 ms cycles so that seven threads keep time here."""
     from importlib import resources
 
-    from bus.layout import Mode
-
     text = (resources.files("hil.scenario") / "builtin" / "case1.toml").read_text()
     for old, new in (("dt = 0.001 ", "dt = 0.02  "), ("alpha1 = 120.0", "alpha1 = 2.0"),
                      ("alpha2 = 100.0", "alpha2 = 1.0"), ("k = 36.0", "k = 2.0"),
@@ -340,19 +339,7 @@ def test_in_real_time_a_crashed_ecu_process_is_on_the_fallback_within_three_cycl
     scenario = load_scenario(path).with_end(1.0)
     scenario = dataclasses.replace(scenario, faults=(
         fault_from_option("crash:ECU4,start=0.2,duration=0.2", scenario, 0),))
-    out = tmp_path / "run"
-    bus = f"virtual:realtime-{uuid.uuid4().hex}"
-    codes: dict[int, int] = {}
-    threads = [threading.Thread(target=lambda k=k: codes.__setitem__(k, ecu_process(
-        k, scenario, bus, mode=Mode.REALTIME, idle_timeout=20.0,
-        report=out / ecu_report_name(k))), daemon=True) for k in range(1, 7)]
-    for thread in threads:
-        thread.start()
-    code, _, _ = plant_process(scenario, bus, out, figures=False, mode=Mode.REALTIME)
-    for thread in threads:
-        thread.join(30.0)
-    merge_ecu_reports(out)
-    stats = json.loads((out / "bus_stats.json").read_text())
+    code, codes, stats = run_as_processes(scenario, tmp_path / "run", mode=Mode.REALTIME)
     assert code == 0 and codes == {k: 0 for k in range(1, 7)}, stats["error"]
     fallbacks = stats["faults"]["fallbacks"]
     four = [f for f in fallbacks if f["carriage"] == 4]
