@@ -189,8 +189,9 @@ def test_analysis_of_the_vcan_captures_equals_the_run(lockstep_run: Path, captur
 def test_realtime_over_vcan_completes_and_accounts_every_cycle(vcan_host, vcan_workdir: Path):
     """The real-time path across processes (blocking ECU driver, deadlines, held commands).
 
-    The guest is ~10x slower than the host, so the cycle is 50 ms and the gains are those
-    the discrete loop tolerates there (paper-notes); timing figures come from elsewhere.
+    The guest is ~10x slower than the host, so the cycle is 50 ms and the gains are ones
+    the discrete-time bound (ecu.stability) accepts there; timing figures come from
+    elsewhere.
     On a loaded CI host the guest misses most deadlines, so the plant applies every command
     a cycle late: the gains are also gentle enough for that (no displacement stiffness to
     ring, no φ̂ compensation to chase the held command). Case 1's own gains ran away there at
