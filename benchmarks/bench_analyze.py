@@ -64,6 +64,7 @@ def stages(capture: Path, out: Path) -> list[tuple[str, float]]:
     from hil.analysis.pipeline import analyze, write_outputs
     from hil.analysis.reader import _read_log, read_capture
     from hil.analysis.rebuild import build_trace, decode_frames
+    from hil.results.drawing import usable_cores
 
     times = []
     t = time.perf_counter()
@@ -97,8 +98,12 @@ def stages(capture: Path, out: Path) -> list[tuple[str, float]]:
     write_outputs(analysis, out, figures=False)
     times.append(("table, analysis.json, metrics.json, trace.csv", time.perf_counter() - t))
     t = time.perf_counter()
+    write_figures(analysis, out, workers=1)
+    times.append(("figures (8 PNGs), one process", time.perf_counter() - t))
+    t = time.perf_counter()
     write_figures(analysis, out)
-    times.append(("figures", time.perf_counter() - t))
+    times.append((f"figures, {usable_cores()} processes (draw_figures)",
+                  time.perf_counter() - t))
     del np
     return times
 

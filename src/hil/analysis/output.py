@@ -243,75 +243,79 @@ def _verdict(case: FeasibilityCase, footnotes: list[str]) -> str:
 
 # -- figures -------------------------------------------------------------------------------
 def write_figures(a: Analysis, out: Path,
-                  progress: Callable[[int, int], None] | None = None) -> list[Path]:
-    """The run figures (`hil.figures.make_figures`) plus bus load, jitter and signals."""
+                  progress: Callable[[int, int], None] | None = None, *,
+                  workers: int | None = None,
+                  beside: Callable[[], object] | None = None) -> list[Path]:
+    """The run figures (`hil.figures.make_figures`) plus bus load, jitter and signals,
+    drawn by `workers` processes (`hil.results.drawing.draw_figures`), this one doing
+    `beside` first."""
+    from hil.results.drawing import draw_figures
+
+    return draw_figures(figure_jobs(a, out), progress=progress, workers=workers,
+                        beside=beside)
+
+
+def figure_jobs(a: Analysis, out: Path) -> list:
+    """`write_figures`' figures as `hil.results.drawing.FigureJob`s."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from hil.results.figures import (
-        FIGURE_NAMES,
-        carriage_colour,
-        force_axis,
-        make_figures,
-        plot_line,
-        plot_steps,
-    )
+    from hil.results import figures
+    from hil.results.drawing import FigureJob
+    from hil.results.figures import carriage_colour, force_axis, plot_line, plot_steps
 
-    paths: list[Path] = []
     band = a.rebuilt.run_info.band
     title = f"{a.scenario} (capture)"
-    has_trace = bool(a.rebuilt.trace.length)
-    own = 1 + bool(a.jitter_samples) + has_trace
-    total = own + (len(FIGURE_NAMES) if has_trace else 0)
+    jobs = figures.figure_jobs(a.rebuilt.trace, out, title=title,
+                               band=band if band is not None else (),
+                               events=a.rebuilt.events)
 
-    def step(done: int, _total: int = 0) -> None:
-        if progress is not None:
-            progress(done, total)
+    def bus_load_figure() -> Path:
+        load = a.report.bus.load
+        fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
+        seconds = load.per_second + ([load.partial_last_second]
+                                     if load.partial_last_second else [])
+        if seconds:
+            starts = [s.start_s for s in seconds]
+            ax.step(starts, [s.worst_case_percent for s in seconds], where="post",
+                    label="worst-case stuffing")
+            ax.step(starts, [s.exact_percent for s in seconds], where="post",
+                    label="exact stuffing")
+        ax.axhline(100, color="r", ls=":", lw=1, label="100 %")
+        ax.set_xlabel("capture time [s] (last step: partial second)")
+        ax.set_ylabel(f"bus load at {load.bitrate / 1000:g} kbit/s [%]")
+        ax.set_title(f"{title}: bus load per second")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        return _save(fig, out / "bus_load.png", plt)
 
-    step(0)
-    if has_trace:
-        paths += make_figures(a.rebuilt.trace, out, title=title,
-                              band=band if band is not None else (),
-                              events=a.rebuilt.events, progress=step)
-
-    load = a.report.bus.load
-    fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
-    seconds = load.per_second + ([load.partial_last_second]
-                                 if load.partial_last_second else [])
-    if seconds:
-        starts = [s.start_s for s in seconds]
-        ax.step(starts, [s.worst_case_percent for s in seconds], where="post",
-                label="worst-case stuffing")
-        ax.step(starts, [s.exact_percent for s in seconds], where="post",
-                label="exact stuffing")
-    ax.axhline(100, color="r", ls=":", lw=1, label="100 %")
-    ax.set_xlabel("capture time [s] (last step: partial second)")
-    ax.set_ylabel(f"bus load at {load.bitrate / 1000:g} kbit/s [%]")
-    ax.set_title(f"{title}: bus load per second")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    paths.append(_save(fig, out / "bus_load.png", plt))
-    step(len(paths))
+    jobs.append(FigureJob("bus_load.png", bus_load_figure, 0.15))
 
     samples = a.jitter_samples
-    if samples:
+
+    def jitter_figure() -> Path:
         fig, axes = plt.subplots(len(samples), 1, figsize=(8, 2.2 * len(samples) + 0.6),
                                  squeeze=False, layout="constrained")
         for ax, (kind, values) in zip(axes[:, 0], samples.items(), strict=True):
-            ax.hist(values * 1e6, bins=100, color="C0", label=f"{kind} frames")
+            # one filled outline, the picture of ax.hist's 100 bars at a third of the cost
+            counts, edges = np.histogram(values * 1e6, bins=100)
+            ax.stairs(counts, edges, fill=True, color="C0", label=f"{kind} frames")
             ax.set_yscale("log")
             ax.set_ylabel("frames")
             ax.legend(fontsize=8, loc="upper right")
             ax.grid(alpha=0.3)
         axes[-1, 0].set_xlabel("inter-arrival time minus GenMsgCycleTime [µs]")
         fig.suptitle(f"{title}: cycle-time jitter per message kind (all carriages, all pages)")
-        paths.append(_save(fig, out / "jitter.png", plt))
-        step(len(paths))
+        return _save(fig, out / "jitter.png", plt)
+
+    if samples:
+        jobs.append(FigureJob("jitter.png", jitter_figure, 0.7))
 
     tr = a.rebuilt.trace.view()
-    if tr.length:
+
+    def signals_figure() -> Path:
         fig, axes = plt.subplots(4, 1, figsize=(8, 9.5), sharex=True, layout="constrained",
                                  gridspec_kw={"height_ratios": [1, 1.4, 1, 1]})
         t, n = tr.t, tr.n
@@ -342,9 +346,11 @@ def write_figures(a: Analysis, out: Path,
             fig.colorbar(mappable, ax=list(axes), label="carriage", pad=0.01)
         fig.suptitle(f"{title}: signals decoded from the bus (BrakeForce: the demand)",
                      fontsize=10)
-        paths.append(_save(fig, out / "signals.png", plt))
-        step(len(paths))
-    return paths
+        return _save(fig, out / "signals.png", plt)
+
+    if tr.length:
+        jobs.append(FigureJob("signals.png", signals_figure, 0.7))
+    return jobs
 
 
 def _save(fig, path: Path, plt) -> Path:

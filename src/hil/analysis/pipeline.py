@@ -399,10 +399,12 @@ def write_outputs(analysis: Analysis, out: Path, *, figures: bool = True,
     written = [write_json(out / "analysis.json", analysis.report),
                write_json(out / "metrics.json", analysis.metrics)]
     path = out / "trace.csv"
-    analysis.rebuilt.trace.write_csv(path)
     written.append(path)
-    if figures:
-        written += write_figures(analysis, out, progress)
+    if figures:  # trace.csv is written here while forked workers draw (draw_figures)
+        written += write_figures(analysis, out, progress,
+                                 beside=lambda: analysis.rebuilt.trace.write_csv(path))
+    else:
+        analysis.rebuilt.trace.write_csv(path)
     return written
 
 

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from functools import cache
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 
+from hil.results.drawing import FigureJob, draw_figures
 from hil.results.trace import Trace
 from plant.units import KMH_PER_MS
 
@@ -168,8 +170,30 @@ def force_axis(ax, values_kn: np.ndarray) -> None:
     ax.yaxis.set_major_formatter(FuncFormatter(_force_label))
     minor = [s * m * 10.0 ** e for s in (-1, 1) for e in range(2, 8) for m in range(2, 10)]
     minor += [s * v for s in (-1, 1) for v in (10.0, 20.0, 30.0, 40.0)]
-    ax.yaxis.set_minor_locator(FixedLocator(minor))
+    ax.yaxis.set_minor_locator(_in_view_locator()(sorted(minor)))
     ax.yaxis.set_minor_formatter(NullFormatter())
+
+
+@cache
+def _in_view_locator() -> type:
+    """A FixedLocator that gives only the locations inside the axis' view.
+
+    matplotlib builds a Tick (two lines, two texts) for every location a locator gives
+    and then draws those in view; the brake-force axis' 104 fixed minor locations cost
+    a third of all figures' time (constrained layout measures every tick), though a
+    panel shows a few decades of them. Those outside the view are never drawn, so the
+    picture is the same."""
+    from matplotlib.ticker import FixedLocator
+
+    class InViewLocator(FixedLocator):
+        def __call__(self) -> list[float]:
+            if self.axis is None:  # not on an axis yet: every location
+                return list(self.tick_values(-math.inf, math.inf))
+            lo, hi = sorted(self.axis.get_view_interval())
+            return [v for v in self.tick_values(lo, hi) if lo <= v <= hi]
+
+    return InViewLocator
+
 
 
 def _force_label(value: float, _pos: int) -> str:
@@ -266,79 +290,87 @@ def brake_force_figure(tr: Trace, path: Path, title: str) -> Path:
 
 def make_figures(trace: Trace, out: Path, *, title: str, band: tuple[float, ...],
                  events: Sequence[tuple[float, str]] = (),
-                 progress: Progress | None = None) -> list[Path]:
+                 progress: Progress | None = None, workers: int | None = None) -> list[Path]:
     """Write velocity, displacement, tracking error, observer and brake-force figures.
 
     `band` is (θ1, θ2), drawn dotted on the displacement figure; () when not known.
     `progress(done, total)` is called before the first figure and after each one: drawing
-    them takes seconds, longer than some runs.
+    them takes seconds, longer than some runs. `workers`: processes that draw them
+    (`hil.results.drawing.draw_figures`; default every usable core).
     """
+    return draw_figures(figure_jobs(trace, out, title=title, band=band, events=events),
+                        progress=progress, workers=workers)
+
+
+def figure_jobs(trace: Trace, out: Path, *, title: str, band: tuple[float, ...],
+                events: Sequence[tuple[float, str]] = ()) -> list[FigureJob]:
+    """`make_figures`' figures as jobs for `draw_figures` (in FIGURE_NAMES' order)."""
     tr = trace.view()
     if tr.length == 0:
         return []
-    plt = pyplot()
+    pyplot()  # imported here, before any worker is forked: they inherit it
     t, n = tr.t, tr.n
-    paths: list[Path] = []
     zooms = _zoom_windows(t, events)
-    total = len(FIGURE_NAMES)
-
-    def done(path: Path) -> None:
-        paths.append(path)
-        if progress is not None:
-            progress(len(paths), total)
-
-    if progress is not None:
-        progress(0, total)
 
     def velocity(ax, sel) -> None:
         ax.plot(t[sel], tr.v_ref[sel] * KMH_PER_MS, "k--", lw=1.2, label="v* (desired)")
         _per_carriage(ax, t[sel], tr.v[sel], "carriage {}", KMH_PER_MS)
 
-    done(_zoomed(t, zooms, velocity, "velocity [km/h]",
-                 f"{title}: velocity of each carriage", out / "velocity.png", n))
+    def velocity_figure() -> Path:
+        return _zoomed(t, zooms, velocity, "velocity [km/h]",
+                       f"{title}: velocity of each carriage", out / "velocity.png", n)
 
-    fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
-    for i in range(n - 1):
-        plot_line(ax, t, tr.dl[:, i] * 100.0, lw=1.0, color=coupler_colour(i + 1, n),
-                  label=f"coupler {i + 1}–{i + 2}")
-    for j, b in enumerate(band):
-        ax.axhline(b * 100, color="r", ls=":", lw=1,
-                   label="band θ1, θ2" if j == 0 else None)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("relative displacement Δl [cm]")
-    ax.set_title(f"{title}: relative displacement of adjacent carriages", fontsize=10)
-    ax.legend(fontsize=7, ncol=3 if n <= LEGEND_MAX else 6)
-    ax.grid(alpha=0.3)
-    done(_save(fig, out / "displacement.png"))
-
-    err = (tr.v - tr.v_ref[:, None]) * KMH_PER_MS
+    def displacement_figure() -> Path:
+        fig, ax = pyplot().subplots(figsize=(8, 4), layout="constrained")
+        for i in range(n - 1):
+            plot_line(ax, t, tr.dl[:, i] * 100.0, lw=1.0, color=coupler_colour(i + 1, n),
+                      label=f"coupler {i + 1}–{i + 2}")
+        for j, b in enumerate(band):
+            ax.axhline(b * 100, color="r", ls=":", lw=1,
+                       label="band θ1, θ2" if j == 0 else None)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("relative displacement Δl [cm]")
+        ax.set_title(f"{title}: relative displacement of adjacent carriages", fontsize=10)
+        ax.legend(fontsize=7, ncol=3 if n <= LEGEND_MAX else 6)
+        ax.grid(alpha=0.3)
+        return _save(fig, out / "displacement.png")
 
     def tracking(ax, sel) -> None:
-        _per_carriage(ax, t[sel], err[sel], "carriage {}")
+        err = (tr.v[sel] - tr.v_ref[sel][:, None]) * KMH_PER_MS
+        _per_carriage(ax, t[sel], err, "carriage {}")
         ax.axhline(0.1, color="grey", ls=":", lw=0.8, label="±0.1 km/h")
         ax.axhline(-0.1, color="grey", ls=":", lw=0.8)
 
-    done(_zoomed(t, zooms, tracking, "tracking error v − v* [km/h]",
-                 f"{title}: velocity tracking error", out / "tracking_error.png", n))
+    def tracking_figure() -> Path:
+        return _zoomed(t, zooms, tracking, "tracking error v − v* [km/h]",
+                       f"{title}: velocity tracking error", out / "tracking_error.png", n)
 
     c = 1 if n > 1 else 0
-    colour = carriage_colour(c + 1, n)
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True,
-                             gridspec_kw={"height_ratios": [2, 1]}, layout="constrained")
-    axes[0].plot(t, tr.phi[:, c] / 1e3, "k", lw=1.2, label=f"φ{c + 1} actual")
-    axes[0].plot(t, tr.phi_hat[:, c] / 1e3, "--", color=colour, lw=1.0,
-                 label=f"φ̂{c + 1} estimate")
-    axes[0].set_ylabel("lumped disturbance [kN]")
-    axes[0].legend(fontsize=8)
-    axes[0].grid(alpha=0.3)
-    plot_line(axes[1], t, (tr.phi_hat[:, c] - tr.phi[:, c]) / 1e3, color=colour, lw=0.8,
-              label=f"φ̂{c + 1} − φ{c + 1}")
-    axes[1].set_ylabel("error [kN]")
-    axes[1].set_xlabel("t [s]")
-    axes[1].legend(fontsize=8)
-    axes[1].grid(alpha=0.3)
-    fig.suptitle(f"{title}: observer estimate for carriage {c + 1}")
-    done(_save(fig, out / f"observer_c{c + 1}.png"))
 
-    done(brake_force_figure(tr, out / "brake_force.png", title))
-    return paths
+    def observer_figure() -> Path:
+        colour = carriage_colour(c + 1, n)
+        fig, axes = pyplot().subplots(2, 1, figsize=(8, 5), sharex=True,
+                                      gridspec_kw={"height_ratios": [2, 1]},
+                                      layout="constrained")
+        axes[0].plot(t, tr.phi[:, c] / 1e3, "k", lw=1.2, label=f"φ{c + 1} actual")
+        axes[0].plot(t, tr.phi_hat[:, c] / 1e3, "--", color=colour, lw=1.0,
+                     label=f"φ̂{c + 1} estimate")
+        axes[0].set_ylabel("lumped disturbance [kN]")
+        axes[0].legend(fontsize=8)
+        axes[0].grid(alpha=0.3)
+        plot_line(axes[1], t, (tr.phi_hat[:, c] - tr.phi[:, c]) / 1e3, color=colour, lw=0.8,
+                  label=f"φ̂{c + 1} − φ{c + 1}")
+        axes[1].set_ylabel("error [kN]")
+        axes[1].set_xlabel("t [s]")
+        axes[1].legend(fontsize=8)
+        axes[1].grid(alpha=0.3)
+        fig.suptitle(f"{title}: observer estimate for carriage {c + 1}")
+        return _save(fig, out / f"observer_c{c + 1}.png")
+
+    # cost: seconds measured for case 1 (n = 6); only the order of drawing depends on it
+    return [FigureJob("velocity.png", velocity_figure, 0.3),
+            FigureJob("displacement.png", displacement_figure, 0.3),
+            FigureJob("tracking_error.png", tracking_figure, 0.3),
+            FigureJob(f"observer_c{c + 1}.png", observer_figure, 0.25),
+            FigureJob("brake_force.png",
+                      lambda: brake_force_figure(tr, out / "brake_force.png", title), 1.6)]

@@ -1,0 +1,172 @@
+"""hil.results.drawing: figures drawn by forked workers are the ones one process draws."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.results import drawing
+from hil.results.drawing import FigureError, FigureJob, draw_figures
+from hil.results.figures import figure_jobs, force_axis, pyplot
+from hil.results.trace import Trace
+
+needs_fork = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork (POSIX)")
+
+
+def _trace(n: int = 4, steps: int = 3000) -> Trace:
+    """A trace with the shapes of a run: a ramp down, a skid, forces over decades."""
+    trace = Trace.allocate(n, steps, [40_000.0] * n)
+    t = np.arange(steps) * 0.001
+    rng = np.random.default_rng(7)
+    trace.t[:] = t
+    trace.v_ref[:] = np.maximum(20.0 - 1.0 * t, 0.0)
+    for i in range(n):
+        trace.v[:, i] = trace.v_ref + 0.01 * np.sin(t * (i + 1))
+        trace.x[:, i] = -20.0 * i + 20.0 * t
+        trace.u[:, i] = 40e3 + 1e3 * rng.standard_normal(steps)
+        trace.u[:5, i] = [3e6, -2e6, 5e5, -1e4, 8e4]
+        trace.applied[:, i] = np.minimum(trace.u[:, i], 60e3)
+        trace.phi[:, i] = 1e3 * np.cos(t)
+        trace.phi_hat[:, i] = trace.phi[:, i] + 50.0 * rng.standard_normal(steps)
+        trace.limited[:, i] = (t > 1.0) & (t < 1.5) & (i == 1)
+    for j in range(n - 1):
+        trace.dl[:, j] = 0.004 * np.sin(t * (j + 2))
+    trace.length = steps
+    return trace
+
+
+def _digests(out: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(out.glob("*.png"))}
+
+
+@needs_fork
+def test_forked_workers_write_the_bytes_one_process_writes(tmp_path: Path) -> None:
+    trace = _trace()
+    serial, forked = tmp_path / "serial", tmp_path / "forked"
+    serial.mkdir()
+    forked.mkdir()
+    events = [(1.0, "adhesion recovered")]
+    one = draw_figures(figure_jobs(trace, serial, title="t", band=(-0.01, 0.01),
+                                   events=events), workers=1)
+    seen: list[tuple[int, int]] = []
+    two = draw_figures(figure_jobs(trace, forked, title="t", band=(-0.01, 0.01),
+                                   events=events),
+                       workers=3, progress=lambda done, total: seen.append((done, total)))
+    assert [p.name for p in one] == [p.name for p in two] == [
+        "velocity.png", "displacement.png", "tracking_error.png", "observer_c2.png",
+        "brake_force.png"]
+    assert _digests(serial) == _digests(forked) and len(_digests(serial)) == 5
+    assert seen[0] == (0, 5) and seen[-1] == (5, 5)
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+
+
+@needs_fork
+def test_beside_runs_in_this_process_while_workers_draw(tmp_path: Path) -> None:
+    pids: list[int] = []
+
+    def job(k: int) -> FigureJob:
+        def draw() -> Path:
+            path = tmp_path / f"{k}.txt"
+            path.write_text(str(os.getpid()))
+            return path
+        return FigureJob(f"{k}.txt", draw, cost=float(k))
+
+    paths = draw_figures([job(k) for k in range(6)], workers=2,
+                         beside=lambda: pids.append(os.getpid()))
+    assert pids == [os.getpid()]
+    assert [p.name for p in paths] == [f"{k}.txt" for k in range(6)]
+    assert all(p.exists() for p in paths)
+
+
+@needs_fork
+def test_a_failing_figure_in_a_worker_is_named(tmp_path: Path) -> None:
+    parent = os.getpid()
+
+    def job(k: int) -> FigureJob:
+        def draw() -> Path:  # fails in a worker; this process takes its time
+            if os.getpid() != parent:
+                raise ValueError("no data in panel 3")
+            import time
+            time.sleep(0.5)
+            return tmp_path / f"{k}.png"
+        return FigureJob(f"{k}.png", draw)
+
+    with pytest.raises(FigureError, match=r"figure \d\.png \(in a figure worker\): "
+                                          r"ValueError: no data in panel 3"):
+        draw_figures([job(k) for k in range(3)], workers=2)
+
+
+def test_a_failing_figure_in_this_process_is_named(tmp_path: Path) -> None:
+    def bad() -> Path:
+        raise KeyError("phi")
+
+    with pytest.raises(FigureError, match=r"figure observer_c2\.png: KeyError"):
+        draw_figures([FigureJob("observer_c2.png", bad)], workers=1)
+
+
+@needs_fork
+def test_a_worker_that_dies_is_reported_not_waited_for(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(drawing, "WORKER_TIMEOUT_S", 30.0)
+    parent = os.getpid()
+
+    def job(k: int) -> FigureJob:
+        def draw() -> Path:  # a worker dies at once; this process takes its time
+            if os.getpid() != parent:
+                os._exit(9)
+            import time
+            time.sleep(0.5)
+            return tmp_path / f"{k}.png"
+        return FigureJob(f"{k}.png", draw)
+
+    with pytest.raises(FigureError, match=r"\d\.png: the figure workers ended .*exit code 9"):
+        draw_figures([job(k) for k in range(3)], workers=2)
+
+
+def test_with_another_thread_running_it_does_not_fork(tmp_path: Path) -> None:
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)
+    other.start()
+    try:
+        paths = draw_figures([FigureJob(f"{k}", lambda k=k: tmp_path / str(os.getpid()))
+                              for k in range(3)], workers=2)
+    finally:
+        stop.set()
+        other.join()
+    assert {p.name for p in paths} == {str(os.getpid())}
+
+
+def test_force_axis_builds_ticks_only_in_view(tmp_path: Path) -> None:
+    """The minor locator gives the locations in the view, the ones drawn."""
+    plt = pyplot()
+    fig, ax = plt.subplots()
+    values = np.array([-3e3, 0.0, 2e4])
+    ax.plot([0, 1, 2], values)
+    force_axis(ax, values)
+    fig.canvas.draw()
+    lo, hi = ax.get_ylim()
+    minor = ax.yaxis.get_minor_locator()()
+    assert minor and all(lo <= v <= hi for v in minor)
+    assert 2e4 in minor and -3e3 in minor and 9e6 not in minor and -9e6 not in minor
+    plt.close(fig)
+
+
+def test_in_a_daemonic_pool_worker_it_draws_there(tmp_path: Path) -> None:
+    """A sweep's pool workers are daemonic and may not start children."""
+    import multiprocessing
+
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        pids = pool.apply(_draw_three_pids, (str(tmp_path),))
+    assert len(set(pids)) == 1
+
+
+def _draw_three_pids(out: str) -> list[str]:
+    paths = draw_figures([FigureJob(f"{k}", lambda: Path(out) / str(os.getpid()))
+                          for k in range(3)], workers=2)
+    return [p.name for p in paths]
