@@ -28,23 +28,33 @@ example:
 """
 
 
-def _commands() -> list:
-    from hil.commands import (
-        analyze,
-        ecu,
-        faults,
-        feasibility,
-        plant,
-        reference,
-        run,
-        scenarios,
-        sweep,
-    )
-
-    return [reference, run, plant, ecu, scenarios, analyze, feasibility, sweep, faults]
+#: The subcommands in the order `hil --help` lists them; each is the module
+#: hil.commands.<name>, which registers the subcommand <name>.
+COMMANDS = ("reference", "run", "plant", "ecu", "scenarios", "analyze", "feasibility",
+            "sweep", "faults")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _commands(only: str | None = None) -> list:
+    """The command modules: all of them, or only `only`'s (a command line that names its
+    command imports that one alone: `hil analyze` does not pay for the harnesses)."""
+    import importlib
+
+    names = (only,) if only in COMMANDS else COMMANDS
+    return [importlib.import_module(f"hil.commands.{name}") for name in names]
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The command a command line names (its first word that is not an option)."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser, or (with `only` one of COMMANDS) the parser of that command."""
     from bus.layout import PROTOCOL_VERSION
     from hil import __version__
 
@@ -59,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="print the traceback of an error, not only its message")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in _commands():
+    for module in _commands(only):
         module.add_subparser(sub)
     return parser
 
@@ -76,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         from bus.errors import RailbrakeError
         from hil.commands.common import json_text
 
-        args = build_parser().parse_args(argv)
+        args = build_parser(_command_of(sys.argv[1:] if argv is None else argv)
+                            ).parse_args(argv)
     except KeyboardInterrupt:  # while the libraries load: half-imported C extensions
         _interrupted()  # can crash the interpreter's clean-up, so leave without it
         sys.stdout.flush()

@@ -70,3 +70,20 @@ def test_a_usage_error_is_one_json_object_with_json(capsys) -> None:
     assert data["exit_code"] == 2 and data["error"]["type"] == "UsageError"
     assert "no other node can join" in data["error"]["message"]
     assert "hil: error:" in out.err
+
+
+def test_a_command_line_builds_only_its_commands_parser() -> None:
+    """`hil analyze ...` imports hil.commands.analyze alone; its parser is the one the
+    whole parser has, and every listed command's module registers that command."""
+    from hil.cli import COMMANDS, _command_of
+
+    assert sorted(COMMANDS) == sorted(_subparsers())
+    for name in COMMANDS:
+        parser = build_parser(name)
+        action = next(a for a in parser._actions
+                      if isinstance(a, argparse._SubParsersAction))
+        assert list(action.choices) == [name]
+        assert action.choices[name].format_help() == _subparsers()[name].format_help()
+    assert _command_of(["--debug", "analyze", "x.log"]) == "analyze"
+    assert _command_of(["--version"]) is None
+    assert build_parser(None).format_help() == build_parser("bogus").format_help()

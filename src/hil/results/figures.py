@@ -172,6 +172,9 @@ def force_axis(ax, values_kn: np.ndarray) -> None:
     minor += [s * v for s in (-1, 1) for v in (10.0, 20.0, 30.0, 40.0)]
     ax.yaxis.set_minor_locator(_in_view_locator()(sorted(minor)))
     ax.yaxis.set_minor_formatter(NullFormatter())
+    # no minor labels (the formatter's are empty): layout then never measures 50 empty
+    # texts per panel and pass; the picture is the same
+    ax.tick_params(axis="y", which="minor", labelleft=False, labelright=False)
 
 
 @cache
