@@ -178,3 +178,15 @@ def test_fast_reader_and_vectorised_frame_length_agree_on_the_whole_capture(case
                            np.zeros(len(fast), bool), np.zeros(len(fast), bool))
     assert bits.tolist() == [exact_bits(i, d) for i, d in
                              zip(fast.arbitration_id.tolist(), fast.data, strict=True)]
+
+
+def test_a_virtual_time_capture_shows_no_jitter(case2) -> None:
+    """The default bus stamps frames in virtual time: every cyclic frame comes exactly
+    one period after the one before, so the analysis reports 0, not the 1e-9 µs of
+    float rounding that subtracting two stamps near 6 s leaves."""
+    base, _ = case2
+    jitter = _json(base / "an" / "analysis.json")["bus"]["jitter"]
+    measured = {name: j for name, j in jitter.items() if j["measured"]}
+    assert len(measured) >= 18
+    for name, j in measured.items():
+        assert j["max_abs_deviation_us"] == 0.0 and j["mean_deviation_us"] == 0.0, name

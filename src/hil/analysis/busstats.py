@@ -378,7 +378,10 @@ def jitter(frames: CaptureFrames, decoded: Decoded, db: Database, order: np.ndar
                 stats[label] = JitterStats(send_type=send_type, frames=int(stamps.size),
                                            period_ms=message.cycle_time, measured=False)
                 continue
-            deviation = np.diff(stamps) - period
+            # to the nanosecond: no capture format stamps finer (candump -L: µs, BLF:
+            # ns), and the differences of two stamps near 25 s carry about 4e-15 s of
+            # float rounding, which a bit-timed or ideal capture would show as jitter
+            deviation = np.round(np.diff(stamps) - period, 9)
             magnitude = np.sort(np.abs(deviation))
             stats[label] = JitterStats(
                 send_type=send_type,
