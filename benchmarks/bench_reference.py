@@ -4,6 +4,8 @@
     python benchmarks/bench_reference.py --carriages 6    # n = 6 only
     python benchmarks/bench_reference.py --end 5          # 5 simulated seconds each
 
+Each run twice: with the compiled loop (`hil.harness._fastref`, the default where it is
+built) and with the pure-Python loop (RAILBRAKE_PURE_PYTHON=1), which give the same trace.
 Reported in docs/performance.md. Targets (issue 15): the 25 s reference of case 1 (n = 6,
 dt = 1 ms) in at most 1 s; n = 64 at least 3x real time; one controller step well under
 50 µs. Times are process time (the CPU this process used: what the code costs, less
@@ -23,7 +25,7 @@ import time
 
 from trains import train_scenario  # benchmarks/trains.py: the n-carriage scenario
 
-from hil.harness.reference import run_reference
+from hil.harness.reference import PURE_PYTHON_ENV, compiled_loop, run_reference
 from hil.scenario import load_scenario
 
 
@@ -53,20 +55,29 @@ def main() -> None:
           f"{' '.join(f'{a:.2f}' for a in os.getloadavg())}")
     step_us = min(bench_controller_step() for _ in range(3))
     print(f"controller step (carriage 2 of 6): {step_us:.2f} µs")
-    for n in args.carriages:
-        scenario = train_scenario(n, args.end or (None if n <= 12 else 5.0), args.case)
-        run_reference(scenario.with_end(0.01))  # the first run pays for imports and setup
-        cpu, wall = [], []
-        for _ in range(args.repeats):
-            t0, w0 = time.process_time(), time.perf_counter()
-            run_reference(scenario)
-            cpu.append(time.process_time() - t0)
-            wall.append(time.perf_counter() - w0)
-        sim = scenario.end
-        print(f"reference {args.case}: n = {n}, dt = {scenario.dt * 1e3:g} ms, {sim:g} s "
-              f"simulated: best {min(cpu):.2f} s, median {statistics.median(cpu):.2f} s "
-              f"process time ({sim / min(cpu):.1f}x real time); best wall {min(wall):.2f} s")
-
+    loops = [("C loop (hil.harness._fastref)", False), ("pure Python", True)]
+    if compiled_loop(load_scenario("case1"), load_scenario("case1").build_model(),
+                     [load_scenario("case1").build_controller(i) for i in range(6)]) is None:
+        print("the compiled loop is not built or not used here: pure Python only")
+        loops = loops[1:]
+    for label, pure in loops:
+        if pure:
+            os.environ[PURE_PYTHON_ENV] = "1"
+        for n in args.carriages:
+            scenario = train_scenario(n, args.end or (None if n <= 12 else 5.0), args.case)
+            run_reference(scenario.with_end(0.01))  # the first run pays for imports, setup
+            cpu, wall = [], []
+            for _ in range(args.repeats):
+                t0, w0 = time.process_time(), time.perf_counter()
+                run_reference(scenario)
+                cpu.append(time.process_time() - t0)
+                wall.append(time.perf_counter() - w0)
+            sim = scenario.end
+            print(f"reference {args.case}, {label}: n = {n}, dt = {scenario.dt * 1e3:g} ms, "
+                  f"{sim:g} s simulated: best {min(cpu):.3f} s, median "
+                  f"{statistics.median(cpu):.3f} s process time ({sim / min(cpu):.1f}x real "
+                  f"time); best wall {min(wall):.3f} s")
+    os.environ.pop(PURE_PYTHON_ENV, None)
 
 if __name__ == "__main__":
     main()

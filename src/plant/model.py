@@ -267,6 +267,26 @@ class TrainModel:
         self._rk4_constants = rk4.constants(p.gaps, p.stiffness, p.hardening, p.davis,
                                             self._inv_mass, self._mass_terms)
 
+    def compiled_tables(self) -> tuple | None:
+        """The constants of the ideal train in the layout of the compiled reference loop
+        (`hil.harness._fastref.Reference`'s arguments after dt), or None where that loop
+        does not model this train (real brakes). The same numbers `plant.rk4` and
+        `apply_adhesion` read: gaps, κ, ε; Davis c0, c1, c2 and 1/m; masses; m g and
+        0.004 m; the track points, segments and each carriage's fixed term per region
+        (None on a segment that changes); μ per carriage (None: unlimited); the
+        adhesion events flat as (carriage, start, duration, μ), in the params' order."""
+        if type(self) is not TrainModel or self._rk4 is None:
+            return None
+        p = self.params
+        events = [value for ev in p.adhesion_events if 0 <= ev.carriage < p.n
+                  for value in (float(ev.carriage), ev.start, ev.duration, ev.mu)]
+        return ((tuple(p.gaps), tuple(p.stiffness), tuple(p.hardening)),
+                tuple(tuple(c[k] for c in self._carriages) for k in range(4)),
+                tuple(p.masses),
+                tuple(tuple(t[k] for t in self._mass_terms) for k in range(2)),
+                tuple(self._track_pos), tuple(v for seg in self._segments for v in seg),
+                tuple(self._carriage_regions), tuple(p.base_adhesion), tuple(events))
+
     # -- forces -------------------------------------------------------------------------
     def _track_terms(self, x: Sequence[float]) -> list[float]:
         """m g sin θ + 0.004 m D of each carriage at its position (eq. (5), `TrackProfile.at`
@@ -293,6 +313,10 @@ class TrainModel:
             w = (x - start) / length
             term = mg * (g0 + w * dg) + cm * (c0 + w * dc)
         return term
+
+    def disturbance(self, t: float) -> list[float]:
+        """d_i(t) of each carriage (N), a new list: what a step at t takes."""
+        return self._disturbance(t)
 
     def _disturbance(self, t: float) -> list[float]:
         """d_i(t) of each carriage, a new list."""

@@ -36,11 +36,18 @@ CAN_FREE = ("plant.model", "plant.units", "plant.errors", "ecu.controller", "ecu
             "plant.actuators", "plant.adhesion", "plant.wsp", "plant.brakes")
 
 
+#: Extension modules: C, no Python imports (the extension's own test holds it).
+COMPILED = {"hil.harness._fastref"}
+
+
 def _modules() -> list[str]:
     names = []
     for package in PACKAGES:
         names.append(package)
         for info in pkgutil.walk_packages([str(SRC / package)], prefix=f"{package}."):
+            if not _path(info.name).exists():  # compiled (hil.harness._fastref): C code
+                assert info.name in COMPILED, f"{info.name} has no Python source"
+                continue
             names.append(info.name)
     return sorted(names)
 

@@ -11,14 +11,17 @@ step with `RunawayError` holding the trace so far (every row finite): the detect
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from itertools import chain
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from ecu.controller import ControlOutput
-from hil.harness.runaway import RunawayCheck, runaway_of, runaway_speed
+from ecu.controller import ConsensusBrakeController, ControlOutput
+from ecu.observer import ObserverGains, SlidingModeObserver
+from hil.harness.runaway import RUNAWAY_DEFORMATION, RunawayCheck, runaway_of, runaway_speed
 from hil.results.trace import Trace
 from hil.scenario import Scenario
 
@@ -128,6 +131,9 @@ def run_reference(
     controllers = [scenario.build_controller(i) for i in range(n)]
     laws = [c.step for c in controllers]
     trace = Trace.allocate(n, steps, scenario.params.masses)
+    loop = compiled_loop(scenario, model, controllers) if ideal else None
+    if loop is not None:
+        return _run_compiled(loop, scenario, model, trace, progress)
     rows = _Rows(trace, scenario.curve.velocity, dt)
     limited = [False] * n
     every = max(steps // 200, 1)
@@ -167,6 +173,86 @@ def run_reference(
                 progress(k, steps)
     finally:
         rows.flush()  # also the rows of a run that stopped (RunawayError holds the trace)
+    if progress:
+        progress(steps, steps)
+    return trace
+
+
+#: Set to run the pure-Python loop even where the compiled one would serve.
+PURE_PYTHON_ENV = "RAILBRAKE_PURE_PYTHON"
+
+
+def compiled_loop(scenario: Scenario, model, controllers: Sequence) -> Any:
+    """The compiled reference loop (`hil.harness._fastref.Reference`) set up for this run,
+    or None where it does not give this run's trace or is not there (then the Python
+    loop runs). It covers the ideal train (`TrainModel`) under the paper's law
+    (`ConsensusBrakeController`, complete velocity graph, couplers to both neighbours),
+    on CPython before 3.12: from 3.12 on, sum() of floats rounds compensated and the
+    law's Σ (v_i - v_j) is no longer the plain sequence of additions law.c does."""
+    if os.environ.get(PURE_PYTHON_ENV) or sys.version_info >= (3, 12):
+        return None
+    try:
+        from hil.harness._fastref import Reference
+    except ImportError:  # not built (no compiler when installed): the Python loop
+        return None
+    tables = model.compiled_tables()
+    n = scenario.n
+    if tables is None or not 2 <= n <= 64:
+        return None
+    curve = scenario.curve
+    laws = []
+    for i, c in enumerate(controllers):
+        if (type(c) is not ConsensusBrakeController or type(c.observer) is not SlidingModeObserver
+                or c.velocity_neighbours != tuple(j for j in range(n) if j != i)
+                or list(c.displacement_offsets) != [j for j in (i - 1, i + 1) if 0 <= j < n]
+                or c.curve != curve or c.dt != scenario.dt or c.mass != scenario.params.masses[i]
+                or c.observer.mass != c.mass or c.observer.dt != c.dt):
+            return None
+        g, sw, offsets = c.gains, c.switches, c.displacement_offsets
+        if c.observer.gains != ObserverGains(g.gamma1, g.gamma2, g.kd, g.layer_periods):
+            return None
+        laws.append((i, c.mass, curve.v0, curve.decel, -offsets.get(i - 1, 0.0),
+                     offsets.get(i + 1, 0.0),
+                     (g.alpha1, g.alpha2, g.delta, g.k, g.kd, g.pinning, g.theta1, g.theta2,
+                      g.length_unit, g.gamma1, g.gamma2, g.barrier_margin, g.layer_periods),
+                     (sw.consensus, sw.potential, sw.tracking, sw.compensation)))
+    check = RunawayCheck(scenario)
+    return Reference(scenario.dt, *tables, laws, list(model.x), list(model.v), check.v_limit,
+                     RUNAWAY_DEFORMATION)
+
+
+def _run_compiled(loop: Any, scenario: Scenario, model, trace: Trace,
+                  progress: Callable[[int, int], None] | None) -> Trace:
+    """`run_reference`'s loop in C: the same rows, the same RunawayError."""
+    n, dt, steps = scenario.n, scenario.dt, scenario.steps
+    arrays = (trace.t, trace.v_ref, trace.v, trace.x, trace.phi, trace.applied, trace.limited,
+              trace.dl, trace.coupler, trace.u, trace.phi_hat, trace.u1, trace.u2, trace.u3)
+    d1 = d2 = d4 = None
+    if scenario.params.disturbances:  # d_i(t) as TrainModel.step asks for it
+        d1, d2, d4 = (np.empty((steps, n)) for _ in range(3))
+        h2 = 0.5 * dt
+        for k in range(steps):
+            t = k * dt
+            d1[k] = model.disturbance(t)
+            d2[k] = model.disturbance(t + h2)
+            d4[k] = model.disturbance(t + dt)
+    every = max(steps // 200, 1)
+    k = 0
+    stopped = -1
+    try:
+        while k < steps and stopped < 0:
+            end = min(k + every, steps)
+            stopped = loop.run(k, end, arrays, d1, d2, d4)
+            trace.length = end if stopped < 0 else stopped + 1
+            if progress:
+                progress(k, steps)
+            k = end
+    finally:
+        trace.slip[:trace.length] = 0.0  # the ideal plant has no wheel (Trace.record_truth)
+        trace.wsp[:trace.length] = 0.0
+    if stopped >= 0:
+        v, x, dl = loop.state()
+        raise RunawayCheck(scenario, trace).error(stopped * dt, v, x, dl)
     if progress:
         progress(steps, steps)
     return trace

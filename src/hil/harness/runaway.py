@@ -84,4 +84,10 @@ class RunawayCheck:
         if not (-lim < min(v) and max(v) < lim and math.isfinite(sum(v))
                 and math.isfinite(sum(x))
                 and min(dl) > -RUNAWAY_DEFORMATION and max(dl) < RUNAWAY_DEFORMATION):
-            raise _runaway(t, self.dt, v, x, dl, lim, self.trace)
+            raise self.error(t, v, x, dl)
+
+    def error(self, t: float, v: Sequence[float], x: Sequence[float],
+              dl: Sequence[float]) -> RunawayError:
+        """The error `check` raises for a state it refuses (the compiled reference loop
+        checks the same conditions and names its state here)."""
+        return _runaway(t, self.dt, v, x, dl, self.v_limit, self.trace)

@@ -1,0 +1,157 @@
+"""The compiled reference loop (hil.harness._fastref) gives the pure-Python loop's trace,
+array for array and bit for bit, and its runaway; where it does not model a run, the
+Python loop runs.
+
+The extension is built by `pip install -e .` (setup.py) where a C compiler is there; it
+is optional, so outside CI a machine without one skips these tests with a message. Under
+CI=true it must be there.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.harness import reference
+from hil.harness.reference import PURE_PYTHON_ENV, compiled_loop, run_reference
+from hil.harness.runaway import RunawayError
+from hil.scenario import load_scenario
+
+try:
+    from hil.harness import _fastref  # noqa: F401
+    BUILT = True
+except ImportError:
+    BUILT = False
+
+if not BUILT and os.environ.get("CI") != "true":
+    pytest.skip("hil.harness._fastref is not built: reinstall with a C compiler "
+                "(pip install -e '.[test]' builds it with cc/gcc and the Python headers)",
+                allow_module_level=True)
+
+SIGNALS = ("t", "v_ref", "v", "x", "phi", "applied", "limited", "dl", "coupler", "u",
+           "phi_hat", "u1", "u2", "u3", "slip", "wsp")
+
+
+def test_the_extension_is_built() -> None:
+    """Under CI the build must not have quietly fallen back to Python."""
+    assert BUILT, "setup.py did not build hil.harness._fastref (see pip install -v)"
+    assert sys.version_info >= (3, 12) or compiled_loop(
+        load_scenario("case1"), load_scenario("case1").build_model(),
+        [load_scenario("case1").build_controller(i) for i in range(6)]) is not None
+
+
+def _both(scenario, monkeypatch: pytest.MonkeyPatch):
+    """(python trace or error, compiled trace or error); the compiled loop does run it."""
+    monkeypatch.delenv(PURE_PYTHON_ENV, raising=False)
+    assert compiled_loop(scenario, scenario.build_model(),
+                         [scenario.build_controller(i) for i in range(scenario.n)]) is not None
+    out = []
+    for pure in (True, False):
+        if pure:
+            monkeypatch.setenv(PURE_PYTHON_ENV, "1")
+        else:
+            monkeypatch.delenv(PURE_PYTHON_ENV, raising=False)
+        try:
+            out.append(run_reference(scenario))
+        except RunawayError as exc:
+            out.append(exc)
+    return out
+
+
+def _assert_same(a, b) -> None:
+    if isinstance(a, RunawayError) or isinstance(b, RunawayError):
+        assert type(a) is type(b) and str(a) == str(b)
+        a, b = a.trace, b.trace
+    assert a.length == b.length
+    for name in SIGNALS:
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+
+
+@pytest.mark.parametrize("name", ["case1", "case1-dry-rail", "case2", "case3",
+                                  "case3-no-u3"])
+def test_builtin_cases_are_the_pythons_bit_for_bit(name: str, monkeypatch) -> None:
+    scenario = load_scenario(name)
+    python, compiled = _both(scenario, monkeypatch)
+    _assert_same(python, compiled)
+    assert python.length == scenario.steps
+
+
+@pytest.mark.parametrize("n", [2, 3, 16, 64])
+def test_other_train_lengths(n: int, monkeypatch) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    try:
+        from trains import train_scenario
+    finally:
+        sys.path.pop(0)
+    python, compiled = _both(train_scenario(n, 1.0), monkeypatch)
+    _assert_same(python, compiled)
+
+
+def test_a_runaway_stops_at_the_same_step_with_the_same_error(monkeypatch) -> None:
+    """Table 2's α1 diverges at 1 ms for n = 16 (docs/paper-notes.md)."""
+    python, compiled = _both(load_scenario("case1").with_carriages(16).with_end(1.0),
+                             monkeypatch)
+    assert isinstance(python, RunawayError)
+    _assert_same(python, compiled)
+
+
+def _variant(tmp_path: Path, name: str, edit) -> object:
+    text = (Path(reference.__file__).parents[1] / "scenario" / "builtin"
+            / "case2.toml").read_text()
+    path = tmp_path / f"{name}.toml"
+    path.write_text(edit(text))
+    return load_scenario(path)
+
+
+VARIANTS = {
+    # base adhesion on every carriage and the skids on top: the clamp acts all run long
+    "low-adhesion": lambda t: t.replace('adhesion = "unlimited"', "adhesion = 0.09"),
+    # a term switched off, other gains, another period
+    "no-potential": lambda t: t + "\n[controller.terms]\npotential = false\nconsensus = true\n",
+    "no-consensus": lambda t: t + "\n[controller.terms]\nconsensus = false\n",
+    "slower": lambda t: re.sub(r"dt = 0\.001", "dt = 0.002", t).replace("alpha1 = 120.0",
+                                                                      "alpha1 = 60.0"),
+    # one track point: the same grade everywhere, on a slope
+    "one-point": lambda t: re.sub(r"\[\[track\]\].*?(?=\[\[skid\]\])",
+                                  "[[track]]\nposition = 0.0\ngrade = 0.01\ncurvature = 1.0\n\n",
+                                  t, flags=re.S),
+}
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_variants_of_a_case(variant: str, tmp_path: Path, monkeypatch) -> None:
+    scenario = _variant(tmp_path, variant, VARIANTS[variant]).with_end(6.0)
+    base = load_scenario("case2")
+    assert (scenario.params, scenario.gains, scenario.switches, scenario.dt) != (
+        base.params, base.gains, base.switches, base.dt), "the edit changed nothing"
+    python, compiled = _both(scenario, monkeypatch)
+    _assert_same(python, compiled)
+
+
+@pytest.mark.parametrize("name", ["case1-metro", "case1-metro-predictive"])
+def test_real_brakes_and_the_predictive_law_run_in_python(name: str) -> None:
+    scenario = load_scenario(name)
+    model = scenario.build_model()
+    assert compiled_loop(scenario, model,
+                         [scenario.build_controller(i) for i in range(scenario.n)]) is None
+
+
+def test_the_environment_variable_asks_for_python(monkeypatch) -> None:
+    scenario = load_scenario("case1")
+    monkeypatch.setenv(PURE_PYTHON_ENV, "1")
+    assert compiled_loop(scenario, scenario.build_model(),
+                         [scenario.build_controller(i) for i in range(6)]) is None
+
+
+def test_progress_is_reported_to_the_end(monkeypatch) -> None:
+    monkeypatch.delenv(PURE_PYTHON_ENV, raising=False)
+    seen: list[tuple[int, int]] = []
+    run_reference(load_scenario("case1").with_end(1.0),
+                  progress=lambda k, total: seen.append((k, total)))
+    assert seen[-1] == (1000, 1000) and len(seen) > 100
+    assert [k for k, _ in seen] == sorted(k for k, _ in seen)
