@@ -170,3 +170,24 @@ def _draw_three_pids(out: str) -> list[str]:
     paths = draw_figures([FigureJob(f"{k}", lambda: Path(out) / str(os.getpid()))
                           for k in range(3)], workers=2)
     return [p.name for p in paths]
+
+
+@needs_fork
+def test_what_was_printed_before_appears_once(tmp_path: Path) -> None:
+    """Block-buffered stdout (a pipe) is flushed before the fork: a worker's exit would
+    otherwise write its inherited copy a second time."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from hil.results.drawing import FigureJob, draw_figures\n"
+        "print('report line')\n"
+        f"out = Path({str(tmp_path)!r})\n"
+        "draw_figures([FigureJob(str(k), lambda k=k: out / str(k)) for k in range(4)],"
+        " workers=2)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=120, check=True)
+    assert result.stdout.count("report line") == 1, result.stdout

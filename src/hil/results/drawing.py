@@ -123,6 +123,8 @@ def _forked(jobs: Sequence[FigureJob], children: int, progress, beside) -> list[
                                       f"{traceback.format_exc()}"))
                 return
 
+    # (multiprocessing flushes stdout and stderr before it forks: what this process
+    # printed does not appear twice; tests/unit/test_drawing.py holds it)
     procs = [ctx.Process(target=work, name=f"figures-{k + 1}", daemon=True)
              for k in range(children)]
     for proc in procs:
