@@ -155,3 +155,29 @@ def test_progress_is_reported_to_the_end(monkeypatch) -> None:
                   progress=lambda k, total: seen.append((k, total)))
     assert seen[-1] == (1000, 1000) and len(seen) > 100
     assert [k for k, _ in seen] == sorted(k for k, _ in seen)
+
+
+def test_bad_arguments_are_errors_not_crashes() -> None:
+    from hil.harness._fastref import Reference
+
+    blank = Reference.__new__(Reference)
+    with pytest.raises(RuntimeError, match="before its __init__"):
+        blank.run(0, 1, (), None, None, None)
+    with pytest.raises(RuntimeError, match="before its __init__"):
+        blank.state()
+    scenario = load_scenario("case1").with_end(0.01)
+    loop = compiled_loop(scenario, scenario.build_model(),
+                         [scenario.build_controller(i) for i in range(6)])
+    trace = reference.Trace.allocate(6, scenario.steps, scenario.params.masses)
+    arrays = (trace.t, trace.v_ref, trace.v, trace.x, trace.phi, trace.applied,
+              trace.limited, trace.dl, trace.coupler, trace.u, trace.phi_hat, trace.u1,
+              trace.u2, trace.u3)
+    with pytest.raises(ValueError, match="outside the trace"):
+        loop.run(0, scenario.steps + 1, arrays, None, None, None)
+    with pytest.raises(ValueError, match="trace array dl"):
+        loop.run(0, 1, (*arrays[:7], trace.u, *arrays[8:]), None, None, None)
+    with pytest.raises(ValueError, match="14 trace arrays"):
+        loop.run(0, 1, arrays[:5], None, None, None)
+    with pytest.raises(ValueError, match="fast reference: n = 1"):
+        Reference(0.001, ((), (), ()), ((1.0,),) * 4, (1.0,), ((1.0,), (1.0,)), (0.0,), (),
+                  ((None, None),), (None,), (), (), (0.0,), (0.0,), 1.0, 1.0)

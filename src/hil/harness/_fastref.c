@@ -155,6 +155,13 @@ static int count_of(PyObject *seq, const char *what)
     return (int)size;
 }
 
+static int Reference_fill(Reference *self, int n, int points, int nev, double dt,
+                          double v_limit, double max_deformation, PyObject *couplers,
+                          PyObject *carriages, PyObject *masses, PyObject *mass_terms,
+                          PyObject *track_pos, PyObject *segments, PyObject *regions,
+                          PyObject *base_mu, PyObject *events, PyObject *laws, PyObject *x0,
+                          PyObject *v0);
+
 /* Reference(dt, couplers, carriages, masses, mass_terms, track_pos, segments, regions,
  *           base_mu, events, laws, x0, v0, v_limit, max_deformation)
  *   couplers: (gaps, stiffness, hardening); carriages: (c0, c1, c2, inv_mass);
@@ -196,6 +203,24 @@ static int Reference_init(Reference *self, PyObject *args, PyObject *kwds)
         PyErr_NoMemory();
         return -1;
     }
+    if (Reference_fill(self, n, points, nev, dt, v_limit, max_deformation, couplers,
+                       carriages, masses, mass_terms, track_pos, segments, regions, base_mu,
+                       events, laws, x0, v0) < 0) {
+        PyMem_Free(self->block);
+        self->block = NULL;
+        return -1;
+    }
+    return 0;
+}
+
+/* Reference_init's second half: lay out the block and read every table into it. */
+static int Reference_fill(Reference *self, int n, int points, int nev, double dt,
+                          double v_limit, double max_deformation, PyObject *couplers,
+                          PyObject *carriages, PyObject *masses, PyObject *mass_terms,
+                          PyObject *track_pos, PyObject *segments, PyObject *regions,
+                          PyObject *base_mu, PyObject *events, PyObject *laws, PyObject *x0,
+                          PyObject *v0)
+{
     rb_law *law_block = (rb_law *)self->block;
     double *p = (double *)(law_block + n);
     self->laws = law_block;
@@ -372,6 +397,10 @@ static PyObject *Reference_run(Reference *self, PyObject *args)
     Py_ssize_t k0, k1;
     PyObject *arrays, *dist[3];
     if (!PyArg_ParseTuple(args, "nnOOOO", &k0, &k1, &arrays, &dist[0], &dist[1], &dist[2])) {
+        return NULL;
+    }
+    if (self->block == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "Reference.run before its __init__ succeeded");
         return NULL;
     }
     enum { A_T, A_VREF, A_V, A_X, A_PHI, A_APPLIED, A_LIMITED, A_DL, A_COUPLER, A_U, A_PHIHAT,
@@ -566,6 +595,10 @@ static PyObject *list_of(const double *values, int count)
 /* state() -> (v, x, couplers of the last period): what RunawayError names */
 static PyObject *Reference_state(Reference *self, PyObject *Py_UNUSED(ignored))
 {
+    if (self->block == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "Reference.state before its __init__ succeeded");
+        return NULL;
+    }
     return Py_BuildValue("(NNN)", list_of(self->v, self->n), list_of(self->x, self->n),
                          list_of(self->dl_last, self->n - 1));
 }
