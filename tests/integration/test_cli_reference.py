@@ -40,3 +40,29 @@ def test_reference_bad_file_is_a_clear_error(tmp_path):
     assert res.returncode == 2
     assert f"{bad}: run.dt: must be positive" in res.stderr
     assert not (tmp_path / "o").exists()  # nothing ran
+
+
+def test_the_compiled_and_the_python_loop_write_the_same_run(tmp_path):
+    """`hil reference` says which loop ran; RAILBRAKE_PURE_PYTHON=1 gives the same bytes."""
+    import os
+
+    try:
+        import hil.harness._fastref  # noqa: F401
+    except ImportError:
+        if os.environ.get("CI") == "true":
+            raise
+        import pytest
+        pytest.skip("hil.harness._fastref not built (pip install -e . with a C compiler)")
+    runs = {}
+    for loop, env in (("compiled", {}), ("python", {"RAILBRAKE_PURE_PYTHON": "1"})):
+        out = tmp_path / loop
+        result = subprocess.run([sys.executable, "-m", "hil.cli", "reference", "case2",
+                                 "--end", "5", "--no-figures", "--out", str(out)],
+                                capture_output=True, text=True, timeout=300,
+                                env={**os.environ, **env})
+        assert result.returncode == 0, result.stderr
+        assert f"({loop} loop" in result.stdout + result.stderr
+        runs[loop] = out
+        assert json.loads((out / "metrics.json").read_text())["extra"]["loop"] == loop
+    assert ((runs["compiled"] / "trace.csv").read_bytes()
+            == (runs["python"] / "trace.csv").read_bytes())

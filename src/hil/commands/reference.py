@@ -23,7 +23,7 @@ from hil.commands.common import (
     written,
 )
 from hil.harness.errors import RunawayError
-from hil.harness.reference import run_reference
+from hil.harness.reference import PURE_PYTHON_ENV, reference_loop, run_reference
 from hil.results.metrics import Metrics
 from hil.results.rundir import ReferenceRun, clear_run_dir, format_table, write_run_dir
 
@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         if bar.enabled:
             print(file=sys.stderr)
     elapsed = time.perf_counter() - t0
-    extra = ReferenceRun(elapsed, error=None if runaway is None else str(runaway))
+    loop = reference_loop(scenario, link)
+    extra = ReferenceRun(elapsed, error=None if runaway is None else str(runaway), loop=loop)
     metrics = write_run_dir(out, scenario, trace, "reference-quantised" if args.quantised
                             else "reference", figures=not args.no_figures, extra=extra,
                             figure_progress=progress_bar(args, "figures"))
@@ -75,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
         emit(args, lambda: format_table(metrics) if metrics is not None else
              "no step completed: no metrics",
              lambda: result_json(out, metrics, None if runaway is None else str(runaway)))
-    note(args, f"\n{written(out)} in {elapsed:.2f} s of simulation")
+    note(args, f"\n{written(out)} in {elapsed:.2f} s of simulation ({loop} loop"
+               + (f"; {PURE_PYTHON_ENV}=1 runs the Python one, the same trace)" if loop ==
+                  "compiled" else ")"))
     if runaway is not None:
         if args.json:  # the result above said it; the error object would be a second one
             print(f"hil reference: error: {runaway}", file=sys.stderr)

@@ -25,7 +25,8 @@ from hil.harness.runaway import RUNAWAY_DEFORMATION, RunawayCheck, runaway_of, r
 from hil.results.trace import Trace
 from hil.scenario import Scenario
 
-__all__ = ["IdealLink", "Link", "run_reference", "runaway_of", "runaway_speed"]
+__all__ = ["PURE_PYTHON_ENV", "IdealLink", "Link", "compiled_loop", "reference_loop",
+           "run_reference", "runaway_of", "runaway_speed"]
 
 
 class Link(Protocol):
@@ -180,6 +181,15 @@ def run_reference(
 
 #: Set to run the pure-Python loop even where the compiled one would serve.
 PURE_PYTHON_ENV = "RAILBRAKE_PURE_PYTHON"
+
+
+def reference_loop(scenario: Scenario, link: Link | None = None) -> str:
+    """Which loop `run_reference(scenario, link=link)` runs: "compiled" or "python"."""
+    if link is not None and type(link) is not IdealLink:
+        return "python"
+    controllers = [scenario.build_controller(i) for i in range(scenario.n)]
+    compiled = compiled_loop(scenario, scenario.build_model(), controllers)
+    return "python" if compiled is None else "compiled"
 
 
 def compiled_loop(scenario: Scenario, model, controllers: Sequence) -> Any:

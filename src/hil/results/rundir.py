@@ -17,14 +17,15 @@ from hil.scenario import Scenario
 
 @dataclass(frozen=True)
 class ReferenceRun:
-    """What a reference run adds to its metrics (`extra`): how long it took, and why it
-    stopped early if it ran away (hil.harness.errors.RunawayError)."""
+    """What a reference run adds to its metrics (`extra`): how long it took, which loop
+    ran it, and why it stopped early if it ran away (hil.harness.errors.RunawayError)."""
 
     wall_time_s: float
     error: str | None = None  # only in the JSON when the run ran away
+    loop: str = "python"  # "compiled": hil.harness._fastref ran it (the same trace)
 
     def to_json(self) -> JsonDict:
-        out: JsonDict = {"wall_time_s": self.wall_time_s}
+        out: JsonDict = {"wall_time_s": self.wall_time_s, "loop": self.loop}
         if self.error is not None:
             out["error"] = self.error
         return out
