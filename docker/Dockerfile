@@ -12,13 +12,15 @@
 # The embedded bus needs no vcan:  docker run --rm railbrake-hil hil run case2
 FROM debian:bookworm-slim
 
+# gcc and python3-dev: pip compiles the reference loop (hil.harness._fastref); without
+# them it installs the pure-Python loop, which gives the same trace
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3 python3-venv python3-pip \
-        can-utils iproute2 \
+        python3-dev gcc libc6-dev can-utils iproute2 \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/railbrake-hil
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY dbc ./dbc
 COPY src ./src
 # Optional build secret "pip_cert": a CA bundle for pip, for hosts behind a TLS-intercepting
