@@ -45,8 +45,40 @@ def _digests(out: Path) -> dict[str, str]:
             for p in sorted(out.glob("*.png"))}
 
 
+def _isolated(case: str, tmp_path: Path) -> None:
+    """Run `case(tmp_path)` of this module in a fresh interpreter. draw_figures forks only
+    in a process without other threads, and a test session has them (the vcan guest's
+    reader, pytest's timeout): there it would draw everything itself and these tests
+    would prove nothing."""
+    import subprocess
+    import sys
+
+    code = ("import importlib.util, pathlib\n"
+            f"spec = importlib.util.spec_from_file_location('drawing_cases', {__file__!r})\n"
+            "module = importlib.util.module_from_spec(spec)\n"
+            "spec.loader.exec_module(module)\n"
+            f"module.{case}(pathlib.Path({str(tmp_path)!r}))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def _with_pids(jobs: list[FigureJob], out: Path) -> list[FigureJob]:
+    """The jobs, each also writing the pid of the process that drew it."""
+    def wrap(job: FigureJob) -> FigureJob:
+        def draw() -> Path:
+            (out / f"{job.name}.pid").write_text(str(os.getpid()))
+            return job.draw()
+        return FigureJob(job.name, draw, job.cost)
+    return [wrap(j) for j in jobs]
+
+
 @needs_fork
 def test_forked_workers_write_the_bytes_one_process_writes(tmp_path: Path) -> None:
+    _isolated("_case_forked_bytes", tmp_path)
+
+
+def _case_forked_bytes(tmp_path: Path) -> None:
     trace = _trace()
     serial, forked = tmp_path / "serial", tmp_path / "forked"
     serial.mkdir()
@@ -55,19 +87,25 @@ def test_forked_workers_write_the_bytes_one_process_writes(tmp_path: Path) -> No
     one = draw_figures(figure_jobs(trace, serial, title="t", band=(-0.01, 0.01),
                                    events=events), workers=1)
     seen: list[tuple[int, int]] = []
-    two = draw_figures(figure_jobs(trace, forked, title="t", band=(-0.01, 0.01),
-                                   events=events),
+    two = draw_figures(_with_pids(figure_jobs(trace, forked, title="t", band=(-0.01, 0.01),
+                                              events=events), forked),
                        workers=3, progress=lambda done, total: seen.append((done, total)))
     assert [p.name for p in one] == [p.name for p in two] == [
         "velocity.png", "displacement.png", "tracking_error.png", "observer_c2.png",
         "brake_force.png"]
     assert _digests(serial) == _digests(forked) and len(_digests(serial)) == 5
+    pids = {p.read_text() for p in forked.glob("*.pid")}
+    assert len(pids) >= 2, "no figure was drawn by a forked worker"
     assert seen[0] == (0, 5) and seen[-1] == (5, 5)
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
 
 
 @needs_fork
 def test_beside_runs_in_this_process_while_workers_draw(tmp_path: Path) -> None:
+    _isolated("_case_beside", tmp_path)
+
+
+def _case_beside(tmp_path: Path) -> None:
     pids: list[int] = []
 
     def job(k: int) -> FigureJob:
@@ -82,10 +120,15 @@ def test_beside_runs_in_this_process_while_workers_draw(tmp_path: Path) -> None:
     assert pids == [os.getpid()]
     assert [p.name for p in paths] == [f"{k}.txt" for k in range(6)]
     assert all(p.exists() for p in paths)
+    assert len({p.read_text() for p in paths}) == 2, "no job ran in a forked worker"
 
 
 @needs_fork
 def test_a_failing_figure_in_a_worker_is_named(tmp_path: Path) -> None:
+    _isolated("_case_failing_worker", tmp_path)
+
+
+def _case_failing_worker(tmp_path: Path) -> None:
     parent = os.getpid()
 
     def job(k: int) -> FigureJob:
@@ -111,9 +154,12 @@ def test_a_failing_figure_in_this_process_is_named(tmp_path: Path) -> None:
 
 
 @needs_fork
-def test_a_worker_that_dies_is_reported_not_waited_for(tmp_path: Path,
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(drawing, "WORKER_TIMEOUT_S", 30.0)
+def test_a_worker_that_dies_is_reported_not_waited_for(tmp_path: Path) -> None:
+    _isolated("_case_dying_worker", tmp_path)
+
+
+def _case_dying_worker(tmp_path: Path) -> None:
+    drawing.WORKER_TIMEOUT_S = 30.0
     parent = os.getpid()
 
     def job(k: int) -> FigureJob:
