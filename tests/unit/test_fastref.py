@@ -181,3 +181,46 @@ def test_bad_arguments_are_errors_not_crashes() -> None:
     with pytest.raises(ValueError, match="fast reference: n = 1"):
         Reference(0.001, ((), (), ()), ((1.0,),) * 4, (1.0,), ((1.0,), (1.0,)), (0.0,), (),
                   ((None, None),), (None,), (), (), (0.0,), (0.0,), 1.0, 1.0)
+
+
+def test_an_edited_python_law_is_what_runs(monkeypatch) -> None:
+    """A user's change to ecu.controller must not be hidden by the compiled loop (which
+    transcribes the law as shipped): the probe sees the disagreement, warns, and the
+    Python loop runs the edited law."""
+    from ecu.controller import ConsensusBrakeController
+
+    monkeypatch.delenv(PURE_PYTHON_ENV, raising=False)
+    monkeypatch.setattr(reference, "_agreement", {})
+    shipped = ConsensusBrakeController.step
+
+    def edited(self, *args, **kwargs):  # one more newton of braking, every period
+        out = shipped(self, *args, **kwargs)
+        return out._replace(u=out.u + 1.0)
+
+    monkeypatch.setattr(ConsensusBrakeController, "step", edited)
+    scenario = load_scenario("case2").with_end(0.5)
+    with pytest.warns(RuntimeWarning, match="disagrees with this process's Python law"):
+        trace = run_reference(scenario)
+    assert reference.reference_loop(scenario) == "python"
+    monkeypatch.setenv(PURE_PYTHON_ENV, "1")
+    python = run_reference(scenario)
+    _assert_same(python, trace)
+    monkeypatch.setattr(ConsensusBrakeController, "step", shipped)
+    monkeypatch.delenv(PURE_PYTHON_ENV)
+    monkeypatch.setattr(reference, "_agreement", {})
+    assert reference.reference_loop(scenario) == "compiled"
+    assert not np.array_equal(run_reference(scenario).u, trace.u)
+
+
+def test_the_probe_runs_once_per_kind_of_run(monkeypatch) -> None:
+    monkeypatch.delenv(PURE_PYTHON_ENV, raising=False)
+    monkeypatch.setattr(reference, "_agreement", {})
+    calls = []
+    probe = reference._run_python
+    monkeypatch.setattr(reference, "_run_python",
+                        lambda *a, **k: calls.append(a[0].steps) or probe(*a, **k))
+    for alpha in (60.0, 90.0, 120.0):  # a sweep's points: one kind of run
+        scenario = load_scenario("case1").with_end(0.5)
+        from dataclasses import replace
+        run_reference(replace(scenario, gains=replace(scenario.gains, alpha1=alpha)))
+    assert calls == [reference.PROBE_STEPS]

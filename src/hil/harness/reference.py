@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from itertools import chain
 from typing import Any, Protocol
@@ -21,6 +22,7 @@ import numpy as np
 
 from ecu.controller import ConsensusBrakeController, ControlOutput
 from ecu.observer import ObserverGains, SlidingModeObserver
+from hil.harness.errors import RunawayError
 from hil.harness.runaway import RUNAWAY_DEFORMATION, RunawayCheck, runaway_of, runaway_speed
 from hil.results.trace import Trace
 from hil.scenario import Scenario
@@ -124,17 +126,29 @@ def run_reference(
     """Run the scenario to its end; returns the full trace.
 
     Raises `RunawayError` (holding the trace so far) at the first step that diverges.
+    Runs the compiled loop where it serves (`compiled_loop`) and agrees with this
+    process's Python law and plant (`_agrees`), else the Python loop: the same trace.
     """
     link = link or IdealLink()
+    if type(link) is IdealLink:
+        model = scenario.build_model()
+        controllers = [scenario.build_controller(i) for i in range(scenario.n)]
+        loop = compiled_loop(scenario, model, controllers)
+        if loop is not None and _agrees(scenario):
+            trace = Trace.allocate(scenario.n, scenario.steps, scenario.params.masses)
+            return _run_compiled(loop, scenario, model, trace, progress)
+    return _run_python(scenario, link, progress)
+
+
+def _run_python(scenario: Scenario, link: Link,
+                progress: Callable[[int, int], None] | None) -> Trace:
+    """`run_reference`'s loop in Python: the law and the plant as this process has them."""
     ideal = type(link) is IdealLink  # values pass unchanged: no per-value calls
     n, dt, steps = scenario.n, scenario.dt, scenario.steps
     model = scenario.build_model()
     controllers = [scenario.build_controller(i) for i in range(n)]
     laws = [c.step for c in controllers]
     trace = Trace.allocate(n, steps, scenario.params.masses)
-    loop = compiled_loop(scenario, model, controllers) if ideal else None
-    if loop is not None:
-        return _run_compiled(loop, scenario, model, trace, progress)
     rows = _Rows(trace, scenario.curve.velocity, dt)
     limited = [False] * n
     every = max(steps // 200, 1)
@@ -189,7 +203,7 @@ def reference_loop(scenario: Scenario, link: Link | None = None) -> str:
         return "python"
     controllers = [scenario.build_controller(i) for i in range(scenario.n)]
     compiled = compiled_loop(scenario, scenario.build_model(), controllers)
-    return "python" if compiled is None else "compiled"
+    return "compiled" if compiled is not None and _agrees(scenario) else "python"
 
 
 def compiled_loop(scenario: Scenario, model, controllers: Sequence) -> Any:
@@ -229,6 +243,67 @@ def compiled_loop(scenario: Scenario, model, controllers: Sequence) -> Any:
     check = RunawayCheck(scenario)
     return Reference(scenario.dt, *tables, laws, list(model.x), list(model.v), check.v_limit,
                      RUNAWAY_DEFORMATION)
+
+
+#: Steps of a run that both loops run once per process and kind of run (`_agrees`).
+PROBE_STEPS = 200
+_agreement: dict[tuple, bool] = {}
+
+
+def _agrees(scenario: Scenario) -> bool:
+    """Whether the compiled loop gives this process's Python trace for the first
+    PROBE_STEPS steps of this kind of run (the terms switched on, whether there are
+    adhesion limits, skid events, disturbances: what selects the code that runs),
+    checked on the first such run of this process.
+
+    The compiled loop transcribes `ecu.controller`, `ecu.observer` and `plant.rk4`. A
+    user who edits one of those (their own variant of the law, say) must get what they
+    wrote: a disagreement warns once and runs the Python loop instead."""
+    p = scenario.params
+    key = (scenario.switches, any(mu is not None for mu in p.base_adhesion),
+           bool(p.adhesion_events), bool(p.disturbances))
+    known = _agreement.get(key)
+    if known is not None:
+        return known
+    probe = scenario.with_end(min(scenario.steps, PROBE_STEPS) * scenario.dt)
+    traces = []
+    for compiled in (False, True):
+        try:
+            if compiled:
+                model = probe.build_model()
+                loop = compiled_loop(probe, model, [probe.build_controller(i)
+                                                    for i in range(probe.n)])
+                if loop is None:
+                    return False
+                out: Any = _run_compiled(loop, probe, model, Trace.allocate(
+                    probe.n, probe.steps, p.masses), None)
+            else:
+                out = _run_python(probe, IdealLink(), None)
+        except RunawayError as exc:
+            out = (str(exc), exc.trace)
+        traces.append(out)
+    agree = _same_run(traces[0], traces[1])
+    if not agree:
+        warnings.warn("the compiled reference loop (hil.harness._fastref) disagrees with "
+                      "this process's Python law or plant (ecu.controller, ecu.observer, "
+                      "plant.rk4 edited?): running the Python loop", RuntimeWarning,
+                      stacklevel=3)
+    _agreement[key] = agree
+    return agree
+
+
+def _same_run(a: Any, b: Any) -> bool:
+    """Two runs' traces (or (error text, trace) of a runaway) equal to the bit."""
+    if isinstance(a, tuple) or isinstance(b, tuple):
+        if not (isinstance(a, tuple) and isinstance(b, tuple) and a[0] == b[0]):
+            return False
+        a, b = a[1], b[1]
+    if a is None or b is None:
+        return a is b
+    return a.length == b.length and all(
+        np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True)
+        for name in ("t", "v_ref", "v", "x", "phi", "applied", "limited", "dl", "coupler",
+                     "u", "phi_hat", "u1", "u2", "u3", "slip", "wsp"))
 
 
 def _run_compiled(loop: Any, scenario: Scenario, model, trace: Trace,
