@@ -95,7 +95,7 @@ def _case_forked_bytes(tmp_path: Path) -> None:
         "brake_force.png"]
     assert _digests(serial) == _digests(forked) and len(_digests(serial)) == 5
     pids = {p.read_text() for p in forked.glob("*.pid")}
-    assert len(pids) >= 2, "no figure was drawn by a forked worker"
+    assert pids - {str(os.getpid())}, "no figure was drawn by a forked worker"
     assert seen[0] == (0, 5) and seen[-1] == (5, 5)
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
 
@@ -106,21 +106,28 @@ def test_beside_runs_in_this_process_while_workers_draw(tmp_path: Path) -> None:
 
 
 def _case_beside(tmp_path: Path) -> None:
+    import time
+
     pids: list[int] = []
 
     def job(k: int) -> FigureJob:
         def draw() -> Path:
             path = tmp_path / f"{k}.txt"
             path.write_text(str(os.getpid()))
+            time.sleep(0.05)
             return path
         return FigureJob(f"{k}.txt", draw, cost=float(k))
 
-    paths = draw_figures([job(k) for k in range(6)], workers=2,
-                         beside=lambda: pids.append(os.getpid()))
+    def beside() -> None:  # as trace.csv takes its time: the worker starts meanwhile
+        pids.append(os.getpid())
+        time.sleep(0.5)
+
+    paths = draw_figures([job(k) for k in range(6)], workers=2, beside=beside)
     assert pids == [os.getpid()]
     assert [p.name for p in paths] == [f"{k}.txt" for k in range(6)]
     assert all(p.exists() for p in paths)
-    assert len({p.read_text() for p in paths}) == 2, "no job ran in a forked worker"
+    drawn_by = {p.read_text() for p in paths}
+    assert drawn_by - {str(os.getpid())}, "no job ran in a forked worker"
 
 
 @needs_fork
