@@ -25,7 +25,7 @@ import time
 
 from trains import train_scenario  # benchmarks/trains.py: the n-carriage scenario
 
-from hil.harness.reference import PURE_PYTHON_ENV, compiled_loop, run_reference
+from hil.harness.reference import PURE_PYTHON_ENV, reference_loop, run_reference
 from hil.scenario import load_scenario
 
 
@@ -56,8 +56,7 @@ def main() -> None:
     step_us = min(bench_controller_step() for _ in range(3))
     print(f"controller step (carriage 2 of 6): {step_us:.2f} µs")
     loops = [("C loop (hil.harness._fastref)", False), ("pure Python", True)]
-    if compiled_loop(load_scenario("case1"), load_scenario("case1").build_model(),
-                     [load_scenario("case1").build_controller(i) for i in range(6)]) is None:
+    if reference_loop(load_scenario("case1")) != "compiled":
         print("the compiled loop is not built or not used here: pure Python only")
         loops = loops[1:]
     for label, pure in loops:
@@ -78,6 +77,7 @@ def main() -> None:
                   f"{statistics.median(cpu):.3f} s process time ({sim / min(cpu):.1f}x real "
                   f"time); best wall {min(wall):.3f} s")
     os.environ.pop(PURE_PYTHON_ENV, None)
+
 
 if __name__ == "__main__":
     main()

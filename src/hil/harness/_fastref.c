@@ -76,12 +76,14 @@ static double track_term(const Reference *r, double x, int i)
 }
 
 /* One RK4 stage: the accelerations a at (xs, vs), with disturbances d; on the first
- * stage also the deformations D, coupler forces C, resistances R and phi P. */
+ * stage (C, D, P not NULL) also the coupler forces C, deformations D and phi P. The
+ * Python writes the first stage as P = ahead - behind - R + d, a = (P - b) / m and the
+ * others as one expression: the same operations in the same order. */
 static void stage(const Reference *r, const double *xs, const double *vs, const double *b,
-                  const double *d, double *a, double *C, double *D, double *R, double *P)
+                  const double *d, double *a, double *C, double *D, double *P)
 {
     int n = r->n;
-    double cpl[64 * 2];
+    double cpl[64];
     double *c = (C != NULL) ? C : cpl;
     for (int j = 0; j < n - 1; j++) {
         double z = xs[j] - xs[j + 1] - r->gap[j];
@@ -97,16 +99,11 @@ static void stage(const Reference *r, const double *xs, const double *vs, const 
                                       : 0.0;
         double ahead = (i > 0) ? c[i - 1] : 0.0;
         double behind = (i < n - 1) ? c[i] : 0.0;
-        double T = track_term(r, xs[i], i);
-        if (R != NULL) {
-            double Ri = running + T;
-            double Pi = ahead - behind - Ri + d[i];
-            R[i] = Ri;
-            P[i] = Pi;
-            a[i] = (Pi - b[i]) * r->inv_mass[i];
-        } else {
-            a[i] = (ahead - behind - (running + T) + d[i] - b[i]) * r->inv_mass[i];
+        double phi = ahead - behind - (running + track_term(r, xs[i], i)) + d[i];
+        if (P != NULL) {
+            P[i] = phi;
         }
+        a[i] = (phi - b[i]) * r->inv_mass[i];
     }
 }
 
@@ -450,9 +447,9 @@ static PyObject *Reference_run(Reference *self, PyObject *args)
     }
     const double zeros[64] = {0.0};
     double dt = self->dt, h2 = 0.5 * dt, h6 = dt / 6.0;
-    double vs[64], xs[64], demand[64], applied[64];
+    double vs[64], xs[64], applied[64];
     double a1[64], a2[64], a3[64], a4[64], Xn[64], Vv[64];
-    double D[64], C[64], R[64], P[64], V2[64], V3[64], V4[64], X2[64], X3[64], X4[64];
+    double D[64], C[64], P[64], V2[64], V3[64], V4[64], X2[64], X3[64], X4[64];
     Py_ssize_t stopped = -1;
     for (Py_ssize_t k = k0; k < k1; k++) {
         double t = (double)k * dt;
@@ -463,7 +460,6 @@ static PyObject *Reference_run(Reference *self, PyObject *args)
         for (int i = 0; i < n; i++) {
             rb_law_output o = rb_law_step(&self->laws[i], t, xs[i], vs[i], vs, xs,
                                           self->limited[i]);
-            demand[i] = o.u;
             row_u[i] = o.u;
             row_u1[i] = o.u1;
             row_u2[i] = o.u2;
@@ -482,7 +478,7 @@ static PyObject *Reference_run(Reference *self, PyObject *args)
                     has = true;
                 }
             }
-            double f = demand[i];
+            double f = row_u[i]; /* the demand */
             bool limited = false;
             if (has) {
                 double cap = mu * self->mass[i] * GRAVITY;
@@ -493,7 +489,7 @@ static PyObject *Reference_run(Reference *self, PyObject *args)
                 if (cap < f) {
                     f = cap;
                 }
-                limited = f != demand[i];
+                limited = f != row_u[i];
             }
             applied[i] = f;
             self->limited[i] = limited;
@@ -504,27 +500,26 @@ static PyObject *Reference_run(Reference *self, PyObject *args)
         const double *d2 = disturbed ? (double *)a[A_COUNT + 1].view.buf + k * n : zeros;
         const double *d4 = disturbed ? (double *)a[A_COUNT + 2].view.buf + k * n : zeros;
         /* plant.rk4 */
-        stage(self, xs, vs, applied, d1, a1, C, D, R, P);
+        stage(self, xs, vs, applied, d1, a1, C, D, P);
         for (int i = 0; i < n; i++) {
             X2[i] = xs[i] + h2 * vs[i];
             V2[i] = vs[i] + h2 * a1[i];
         }
-        stage(self, X2, V2, applied, d2, a2, NULL, NULL, NULL, NULL);
+        stage(self, X2, V2, applied, d2, a2, NULL, NULL, NULL);
         for (int i = 0; i < n; i++) {
             X3[i] = xs[i] + h2 * V2[i];
             V3[i] = vs[i] + h2 * a2[i];
         }
-        stage(self, X3, V3, applied, d2, a3, NULL, NULL, NULL, NULL);
+        stage(self, X3, V3, applied, d2, a3, NULL, NULL, NULL);
         for (int i = 0; i < n; i++) {
             X4[i] = xs[i] + dt * V3[i];
             V4[i] = vs[i] + dt * a3[i];
         }
-        stage(self, X4, V4, applied, d4, a4, NULL, NULL, NULL, NULL);
+        stage(self, X4, V4, applied, d4, a4, NULL, NULL, NULL);
         for (int i = 0; i < n; i++) {
             Xn[i] = xs[i] + h6 * (vs[i] + 2.0 * V2[i] + 2.0 * V3[i] + V4[i]);
             Vv[i] = vs[i] + h6 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i]);
         }
-        (void)R;
         col[A_T][k] = t;
         col[A_VREF][k] = rb_curve_velocity(self->laws[0].setup.curve_v0,
                                          self->laws[0].setup.curve_decel, t);

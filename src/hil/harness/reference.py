@@ -24,8 +24,11 @@ from ecu.controller import ConsensusBrakeController, ControlOutput
 from ecu.observer import ObserverGains, SlidingModeObserver
 from hil.harness.errors import RunawayError
 from hil.harness.runaway import RUNAWAY_DEFORMATION, RunawayCheck, runaway_of, runaway_speed
-from hil.results.trace import Trace
+from hil.results.trace import CARRIAGE_SIGNALS, COUPLER_SIGNALS, Trace
 from hil.scenario import Scenario
+
+#: Set to run the pure-Python loop even where the compiled one would serve.
+PURE_PYTHON_ENV = "RAILBRAKE_PURE_PYTHON"
 
 __all__ = ["PURE_PYTHON_ENV", "IdealLink", "Link", "compiled_loop", "reference_loop",
            "run_reference", "runaway_of", "runaway_speed"]
@@ -130,23 +133,20 @@ def run_reference(
     process's Python law and plant (`_agrees`), else the Python loop: the same trace.
     """
     link = link or IdealLink()
-    if type(link) is IdealLink:
-        model = scenario.build_model()
-        controllers = [scenario.build_controller(i) for i in range(scenario.n)]
-        loop = compiled_loop(scenario, model, controllers)
-        if loop is not None and _agrees(scenario):
-            trace = Trace.allocate(scenario.n, scenario.steps, scenario.params.masses)
-            return _run_compiled(loop, scenario, model, trace, progress)
-    return _run_python(scenario, link, progress)
+    model = scenario.build_model()
+    controllers = [scenario.build_controller(i) for i in range(scenario.n)]
+    loop = _compiled_for(scenario, link, model, controllers)
+    if loop is not None:
+        return _run_compiled(loop, scenario, model, progress)
+    return _run_python(scenario, link, progress, model, controllers)
 
 
-def _run_python(scenario: Scenario, link: Link,
-                progress: Callable[[int, int], None] | None) -> Trace:
-    """`run_reference`'s loop in Python: the law and the plant as this process has them."""
+def _run_python(scenario: Scenario, link: Link, progress: Callable[[int, int], None] | None,
+                model, controllers: Sequence) -> Trace:
+    """`run_reference`'s loop in Python: the law and the plant as this process has them
+    (`model` and `controllers` fresh from the scenario)."""
     ideal = type(link) is IdealLink  # values pass unchanged: no per-value calls
     n, dt, steps = scenario.n, scenario.dt, scenario.steps
-    model = scenario.build_model()
-    controllers = [scenario.build_controller(i) for i in range(n)]
     laws = [c.step for c in controllers]
     trace = Trace.allocate(n, steps, scenario.params.masses)
     rows = _Rows(trace, scenario.curve.velocity, dt)
@@ -193,17 +193,20 @@ def _run_python(scenario: Scenario, link: Link,
     return trace
 
 
-#: Set to run the pure-Python loop even where the compiled one would serve.
-PURE_PYTHON_ENV = "RAILBRAKE_PURE_PYTHON"
-
-
 def reference_loop(scenario: Scenario, link: Link | None = None) -> str:
     """Which loop `run_reference(scenario, link=link)` runs: "compiled" or "python"."""
-    if link is not None and type(link) is not IdealLink:
-        return "python"
-    controllers = [scenario.build_controller(i) for i in range(scenario.n)]
-    compiled = compiled_loop(scenario, scenario.build_model(), controllers)
-    return "compiled" if compiled is not None and _agrees(scenario) else "python"
+    loop = _compiled_for(scenario, link or IdealLink(), scenario.build_model(),
+                         [scenario.build_controller(i) for i in range(scenario.n)])
+    return "python" if loop is None else "compiled"
+
+
+def _compiled_for(scenario: Scenario, link: Link, model, controllers: Sequence) -> Any:
+    """The compiled loop for this run where it serves and agrees with this process's
+    Python (`compiled_loop`, `_agrees`), else None: the one decision of `run_reference`."""
+    if type(link) is not IdealLink:
+        return None
+    loop = compiled_loop(scenario, model, controllers)
+    return loop if loop is not None and _agrees(scenario) else None
 
 
 def compiled_loop(scenario: Scenario, model, controllers: Sequence) -> Any:
@@ -240,9 +243,8 @@ def compiled_loop(scenario: Scenario, model, controllers: Sequence) -> Any:
                      (g.alpha1, g.alpha2, g.delta, g.k, g.kd, g.pinning, g.theta1, g.theta2,
                       g.length_unit, g.gamma1, g.gamma2, g.barrier_margin, g.layer_periods),
                      (sw.consensus, sw.potential, sw.tracking, sw.compensation)))
-    check = RunawayCheck(scenario)
-    return Reference(scenario.dt, *tables, laws, list(model.x), list(model.v), check.v_limit,
-                     RUNAWAY_DEFORMATION)
+    return Reference(scenario.dt, *tables, laws, list(model.x), list(model.v),
+                     runaway_speed(scenario), RUNAWAY_DEFORMATION)
 
 
 #: Steps of a run that both loops run once per process and kind of run (`_agrees`).
@@ -268,17 +270,14 @@ def _agrees(scenario: Scenario) -> bool:
     probe = scenario.with_end(min(scenario.steps, PROBE_STEPS) * scenario.dt)
     traces = []
     for compiled in (False, True):
+        model = probe.build_model()
+        controllers = [probe.build_controller(i) for i in range(probe.n)]
+        loop = compiled_loop(probe, model, controllers) if compiled else None
+        if compiled and loop is None:
+            return False
         try:
-            if compiled:
-                model = probe.build_model()
-                loop = compiled_loop(probe, model, [probe.build_controller(i)
-                                                    for i in range(probe.n)])
-                if loop is None:
-                    return False
-                out: Any = _run_compiled(loop, probe, model, Trace.allocate(
-                    probe.n, probe.steps, p.masses), None)
-            else:
-                out = _run_python(probe, IdealLink(), None)
+            out: Any = (_run_compiled(loop, probe, model, None) if compiled
+                        else _run_python(probe, IdealLink(), None, model, controllers))
         except RunawayError as exc:
             out = (str(exc), exc.trace)
         traces.append(out)
@@ -302,14 +301,19 @@ def _same_run(a: Any, b: Any) -> bool:
         return a is b
     return a.length == b.length and all(
         np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True)
-        for name in ("t", "v_ref", "v", "x", "phi", "applied", "limited", "dl", "coupler",
-                     "u", "phi_hat", "u1", "u2", "u3", "slip", "wsp"))
+        for name in _SIGNALS)
 
 
-def _run_compiled(loop: Any, scenario: Scenario, model, trace: Trace,
+#: Every array of a Trace
+_SIGNALS = ("t", "v_ref", *(name for name, _, _ in CARRIAGE_SIGNALS),
+            *(name for name, _, _ in COUPLER_SIGNALS))
+
+
+def _run_compiled(loop: Any, scenario: Scenario, model,
                   progress: Callable[[int, int], None] | None) -> Trace:
     """`run_reference`'s loop in C: the same rows, the same RunawayError."""
     n, dt, steps = scenario.n, scenario.dt, scenario.steps
+    trace = Trace.allocate(n, steps, scenario.params.masses)
     arrays = (trace.t, trace.v_ref, trace.v, trace.x, trace.phi, trace.applied, trace.limited,
               trace.dl, trace.coupler, trace.u, trace.phi_hat, trace.u1, trace.u2, trace.u3)
     d1 = d2 = d4 = None

@@ -46,11 +46,12 @@ class FigureJob:
 
 
 def usable_cores() -> int:
-    """Cores this process may run on (its affinity mask, where the OS has one)."""
+    """Cores this process may run on (its affinity mask, where the OS has one): the
+    default number of figure workers and of a sweep's local pool."""
     try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def draw_figures(jobs: Sequence[FigureJob], *,

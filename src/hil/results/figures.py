@@ -198,7 +198,6 @@ def _in_view_locator() -> type:
     return InViewLocator
 
 
-
 def _force_label(value: float, _pos: int) -> str:
     if value == 0:
         return "0"

@@ -34,14 +34,6 @@ def batches(points: list[Point], size: int) -> list[list[Point]]:
     return [b for b in (points[j::count] for j in range(count)) if b]
 
 
-def default_workers() -> int:
-    """The machine's size: the CPUs this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def run_serial(sweep: Sweep, points: list[Point]) -> Iterator[dict]:
     for p in points:
         yield from run_batch(sweep, [p])

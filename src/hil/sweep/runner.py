@@ -10,8 +10,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+from hil.results.drawing import usable_cores
 from hil.results.progress import ProgressBar
-from hil.sweep.backends import default_workers, run_dask, run_pool, run_serial
+from hil.sweep.backends import run_dask, run_pool, run_serial
 from hil.sweep.points import FAILED, OK, UNSTABLE, plan
 from hil.sweep.spec import Sweep
 from hil.sweep.stats import left_band, wilson
@@ -65,7 +66,7 @@ def run_sweep(sweep: Sweep, out: Path, *, workers: int | None = None,
     counts = {OK: 0, UNSTABLE: 0, FAILED: 0}
     for i in done:
         counts[log.records[i]["status"]] += 1
-    workers = workers or default_workers()
+    workers = workers or usable_cores()
     stream: Iterator[dict]
     if not todo:
         stream, backend = iter(()), "nothing to run"
