@@ -170,3 +170,22 @@ def test_sweep_benchmark_runs():
                           "--no-dask"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "speed-up 2 workers vs 1" in res.stdout and "ms per point" in res.stdout
+
+
+def test_batches_cover_every_point_once_and_shrink_towards_the_end():
+    """Guided batches: each point once, at most MAX_BATCH, sizes never growing, single
+    points at the end (so the workers finish together), and a batch mixes the plan."""
+    from hil.sweep.backends import MAX_BATCH, batches
+    from hil.sweep.points import Point
+
+    for total, workers in ((1, 2), (7, 2), (400, 2), (401, 3), (50, 8)):
+        points = [Point(i, (("run.dt", i),)) for i in range(total)]
+        out = batches(points, workers)
+        flat = [p.index for b in out for p in b]
+        assert sorted(flat) == list(range(total))
+        sizes = [len(b) for b in out]
+        assert max(sizes) <= MAX_BATCH
+        assert sizes == sorted(sizes, reverse=True)
+        assert sizes[-1] == 1
+    first = batches([Point(i, ()) for i in range(400)], 2)[0]
+    assert max(p.index for p in first) - min(p.index for p in first) > 300

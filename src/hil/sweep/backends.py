@@ -4,8 +4,11 @@ Each backend takes the points still to do and yields every point's record as its
 finishes. Points go out in batches: a reference point takes tens of milliseconds, and a
 batch of several keeps the per-task cost of the pool or the scheduler (a pickle, a
 round trip, a scheduler decision: about 1 ms on Dask) small next to the work. Batches
-are strided over the plan (batch j takes points j, j + B, ...), so that every batch holds
-a mix of cheap and costly points and the workers finish together.
+are cut from the plan taken in strides (points j, j + S, j + 2S, ...), so that every
+batch holds a mix of cheap and costly points, and they shrink as the work left does
+(guided scheduling: a batch is 1/(4 × workers) of what is left, at most `MAX_BATCH`,
+down to one point), so that the workers finish together: with equal batches the last
+one ran alone for up to a batch's time (measured, docs/performance.md "Sweeps").
 """
 
 from __future__ import annotations
@@ -25,13 +28,18 @@ MAX_BATCH = 16  # points: a killed sweep loses at most this many per worker
 BATCHES_PER_WORKER = 4  # enough for the slower batches to even out
 
 
-def batch_size(todo: int, workers: int) -> int:
-    return max(1, min(MAX_BATCH, math.ceil(todo / (max(workers, 1) * BATCHES_PER_WORKER))))
-
-
-def batches(points: list[Point], size: int) -> list[list[Point]]:
-    count = max(1, math.ceil(len(points) / size))
-    return [b for b in (points[j::count] for j in range(count)) if b]
+def batches(points: list[Point], workers: int) -> list[list[Point]]:
+    """The points in batches that mix the plan and shrink towards the end."""
+    stride = max(1, math.ceil(len(points) / MAX_BATCH))
+    order = [p for j in range(stride) for p in points[j::stride]]
+    out: list[list[Point]] = []
+    start = 0
+    while start < len(order):
+        left = len(order) - start
+        size = max(1, min(MAX_BATCH, math.ceil(left / (max(workers, 1) * BATCHES_PER_WORKER))))
+        out.append(order[start:start + size])
+        start += size
+    return out
 
 
 def run_serial(sweep: Sweep, points: list[Point]) -> Iterator[dict]:
@@ -60,7 +68,7 @@ def run_pool(sweep: Sweep, points: list[Point], workers: int) -> Iterator[dict]:
                                initializer=_pool_worker, initargs=(os.getpid(),))
     try:
         pending: set[Future] = {pool.submit(run_batch, sweep, b)
-                                for b in batches(points, batch_size(len(points), workers))}
+                                for b in batches(points, workers)}
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for future in done:
@@ -85,7 +93,7 @@ def run_dask(sweep: Sweep, points: list[Point], address: str) -> Iterator[dict]:
         if workers == 0:
             raise ClusterError(f"the Dask scheduler at {address} has no workers")
         futures = [client.submit(run_batch, sweep, b, pure=False)
-                   for b in batches(points, batch_size(len(points), workers))]
+                   for b in batches(points, workers)]
         try:
             for future in as_completed(futures, loop=client.loop, raise_errors=False):
                 try:
