@@ -195,19 +195,43 @@ def test_with_another_thread_running_it_does_not_fork(tmp_path: Path) -> None:
     assert {p.name for p in paths} == {str(os.getpid())}
 
 
-def test_force_axis_builds_ticks_only_in_view(tmp_path: Path) -> None:
-    """The minor locator gives the locations in the view, the ones drawn."""
-    plt = pyplot()
-    fig, ax = plt.subplots()
-    values = np.array([-3e3, 0.0, 2e4])
-    ax.plot([0, 1, 2], values)
-    force_axis(ax, values)
+def _force_panels(plt, real_minor_ticks: bool):
+    """Two panels on the brake-force axis (shared y, one with negative values), with its
+    minor marks, or with matplotlib's own minor ticks at the same locations instead."""
+    from matplotlib.ticker import FixedLocator, NullFormatter
+
+    from hil.results.figures import FORCE_MINOR_KN
+
+    fig, axes = plt.subplots(1, 2, sharey=True, layout="constrained", figsize=(6, 3))
+    values = np.array([-3e3, 0.0, 40.0, 2e4])
+    for ax in axes:
+        ax.plot([0, 1, 2, 3], values)
+        force_axis(ax, values)
+        ax.grid(alpha=0.3, which="major")
+        if real_minor_ticks:
+            for artist in list(ax.artists) + [a for a in ax.get_children()
+                                              if type(a).__name__ == "MinorMarks"]:
+                artist.remove()
+            ax.yaxis.set_minor_locator(FixedLocator(FORCE_MINOR_KN))
+            ax.yaxis.set_minor_formatter(NullFormatter())
     fig.canvas.draw()
-    lo, hi = ax.get_ylim()
-    minor = ax.yaxis.get_minor_locator()()
-    assert minor and all(lo <= v <= hi for v in minor)
-    assert 2e4 in minor and -3e3 in minor and 9e6 not in minor and -9e6 not in minor
+    return fig, np.asarray(fig.canvas.buffer_rgba()).copy()
+
+
+def test_force_axis_minor_marks_draw_what_minor_ticks_would(tmp_path: Path) -> None:
+    """The brake-force axis draws its minor ticks as one line of tick markers (a Tick per
+    location cost most of the figures' time): the picture is the same, pixel for pixel,
+    and no minor Tick is built."""
+    plt = pyplot()
+    fig, marks = _force_panels(plt, real_minor_ticks=False)
+    built = len(fig.axes[0].yaxis.minorTicks)
     plt.close(fig)
+    fig, ticks = _force_panels(plt, real_minor_ticks=True)
+    drawn = len(fig.axes[0].yaxis.minorTicks)
+    plt.close(fig)
+    assert marks.shape == ticks.shape
+    assert np.array_equal(marks, ticks)
+    assert built <= 1 < drawn
 
 
 def test_in_a_daemonic_pool_worker_it_draws_there(tmp_path: Path) -> None:

@@ -150,7 +150,7 @@ def carriage_legend(ax, fig, n: int, *, loc: str = "best", ncol: int = 2) -> Non
 
 def force_axis(ax, values_kn: np.ndarray) -> None:
     """Symlog brake-force axis whose tick labels never overlap: 0, ±25, then decades."""
-    from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
 
     finite = values_kn[np.isfinite(values_kn)]
     top = float(finite.max()) if finite.size else FORCE_LINEAR_KN
@@ -168,34 +168,55 @@ def force_axis(ax, values_kn: np.ndarray) -> None:
         decade *= 10
     ax.yaxis.set_major_locator(FixedLocator(sorted(ticks)))
     ax.yaxis.set_major_formatter(FuncFormatter(_force_label))
-    minor = [s * m * 10.0 ** e for s in (-1, 1) for e in range(2, 8) for m in range(2, 10)]
-    minor += [s * v for s in (-1, 1) for v in (10.0, 20.0, 30.0, 40.0)]
-    ax.yaxis.set_minor_locator(_in_view_locator()(sorted(minor)))
-    ax.yaxis.set_minor_formatter(NullFormatter())
-    # no minor labels (the formatter's are empty): layout then never measures 50 empty
-    # texts per panel and pass; the picture is the same
-    ax.tick_params(axis="y", which="minor", labelleft=False, labelright=False)
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.add_artist(_minor_marks()(ax, FORCE_MINOR_KN))
+
+
+#: The brake-force axis' minor tick locations (kN): 2..9 per decade, 10..40 in the
+#: linear part.
+FORCE_MINOR_KN = tuple(sorted(
+    [s * m * 10.0 ** e for s in (-1, 1) for e in range(2, 8) for m in range(2, 10)]
+    + [s * v for s in (-1, 1) for v in (10.0, 20.0, 30.0, 40.0)]))
 
 
 @cache
-def _in_view_locator() -> type:
-    """A FixedLocator that gives only the locations inside the axis' view.
+def _minor_marks() -> type:
+    """The y axis' minor tick marks as one line of tick markers, at the locations in view.
 
-    matplotlib builds a Tick (two lines, two texts) for every location a locator gives
-    and then draws those in view; the brake-force axis' 104 fixed minor locations cost
-    a third of all figures' time (constrained layout measures every tick), though a
-    panel shows a few decades of them. Those outside the view are never drawn, so the
-    picture is the same."""
-    from matplotlib.ticker import FixedLocator
+    matplotlib builds a Tick (two lines, two texts) for every minor location and
+    constrained layout measures each on every pass: on the brake-force figure that was
+    most of the cost of all figures of a run (docs/performance.md, "Capture analysis").
+    A tick's mark is a TICKLEFT marker at x = 0 in the axis' tick transform; this line
+    is that marker, with the minor tick's size, width and colour, at every location
+    inside the view, so the picture is the same (a test compares the pixels)."""
+    import matplotlib as mpl
+    from matplotlib.lines import TICKLEFT, TICKRIGHT, Line2D
 
-    class InViewLocator(FixedLocator):
-        def __call__(self) -> list[float]:
-            if self.axis is None:  # not on an axis yet: every location
-                return list(self.tick_values(-math.inf, math.inf))
-            lo, hi = sorted(self.axis.get_view_interval())
-            return [v for v in self.tick_values(lo, hi) if lo <= v <= hi]
+    class MinorMarks(Line2D):
+        def __init__(self, ax, locations: Sequence[float]) -> None:
+            rc = mpl.rcParams
+            direction = rc["ytick.direction"]
+            marker = {"out": TICKLEFT, "in": TICKRIGHT}.get(direction, "_")
+            colour = rc["ytick.color"]
+            super().__init__([], [], linestyle="none", marker=marker, color=colour,
+                             markeredgecolor=colour, markersize=rc["ytick.minor.size"],
+                             markeredgewidth=rc["ytick.minor.width"],
+                             # drawn right after the axis (its major ticks and grid), as
+                             # the axis drew its minor ticks, and before the data
+                             zorder=ax.yaxis.get_zorder() + 0.01,
+                             transform=ax.get_yaxis_transform(which="tick1"),
+                             clip_on=False)
+            self.set_in_layout(False)  # inside the major tick labels' room, as ticks are
+            self._axis, self._locations = ax.yaxis, np.asarray(locations, dtype=float)
+            self.set_visible(bool(rc["ytick.left"] and rc["ytick.minor.left"]))
 
-    return InViewLocator
+        def draw(self, renderer) -> None:
+            lo, hi = sorted(self._axis.get_view_interval())
+            ys = self._locations[(self._locations >= lo) & (self._locations <= hi)]
+            self.set_data(np.zeros(len(ys)), ys)
+            super().draw(renderer)
+
+    return MinorMarks
 
 
 def _force_label(value: float, _pos: int) -> str:
