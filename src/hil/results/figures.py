@@ -190,7 +190,8 @@ def _minor_marks() -> type:
     is that marker, with the minor tick's size, width and colour, at every location
     inside the view, so the picture is the same (a test compares the pixels)."""
     import matplotlib as mpl
-    from matplotlib.lines import TICKLEFT, TICKRIGHT, Line2D
+    from matplotlib.lines import Line2D
+    from matplotlib.markers import TICKLEFT, TICKRIGHT
 
     class MinorMarks(Line2D):
         def __init__(self, ax, locations: Sequence[float]) -> None:
