@@ -197,9 +197,10 @@ def _minor_marks() -> type:
         def __init__(self, ax, locations: Sequence[float]) -> None:
             rc = mpl.rcParams
             direction = rc["ytick.direction"]
-            marker = {"out": TICKLEFT, "in": TICKRIGHT}.get(direction, "_")
+            marker: int | str = {"out": TICKLEFT, "in": TICKRIGHT}.get(direction, "_")
             colour = rc["ytick.color"]
-            super().__init__([], [], linestyle="none", marker=marker, color=colour,
+            super().__init__([], [], linestyle="none", marker=marker,  # type: ignore[arg-type]
+                             color=colour,
                              markeredgecolor=colour, markersize=rc["ytick.minor.size"],
                              markeredgewidth=rc["ytick.minor.width"],
                              # drawn right after the axis (its major ticks and grid), as
