@@ -189,3 +189,8 @@ def test_batches_cover_every_point_once_and_shrink_towards_the_end():
         assert sizes[-1] == 1
     first = batches([Point(i, ()) for i in range(400)], 2)[0]
     assert max(p.index for p in first) - min(p.index for p in first) > 300
+    # Dask's: larger, and no smaller than `smallest` but for what is left at the end
+    dask = batches([Point(i, ()) for i in range(400)], 2, per_worker=2, smallest=8,
+                   largest=32)
+    assert sorted(p.index for b in dask for p in b) == list(range(400))
+    assert max(len(b) for b in dask) == 32 and all(len(b) >= 8 for b in dask[:-1])

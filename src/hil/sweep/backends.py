@@ -6,9 +6,10 @@ batch of several keeps the per-task cost of the pool or the scheduler (a pickle,
 round trip, a scheduler decision: about 1 ms on Dask) small next to the work. Batches
 are cut from the plan taken in strides (points j, j + S, j + 2S, ...), so that every
 batch holds a mix of cheap and costly points, and they shrink as the work left does
-(guided scheduling: a batch is 1/(4 × workers) of what is left, at most `MAX_BATCH`,
-down to one point), so that the workers finish together: with equal batches the last
-one ran alone for up to a batch's time (measured, docs/performance.md "Sweeps").
+(guided scheduling: on the local pool a batch is 1/(4 × workers) of what is left, at most
+`MAX_BATCH`, down to one point), so that the workers finish together: with equal batches
+the last one ran alone for up to a batch's time (measured, docs/performance.md "Sweeps").
+On Dask, where a task costs more, they are larger (`DASK_BATCHES`).
 """
 
 from __future__ import annotations
@@ -28,15 +29,25 @@ MAX_BATCH = 16  # points: a killed sweep loses at most this many per worker
 BATCHES_PER_WORKER = 4  # enough for the slower batches to even out
 
 
-def batches(points: list[Point], workers: int) -> list[list[Point]]:
-    """The points in batches that mix the plan and shrink towards the end."""
-    stride = max(1, math.ceil(len(points) / MAX_BATCH))
+#: On Dask a task costs more (the scheduler's round trip, and on a small machine its
+#: processes share the cores): fewer, larger batches. Measured on the 400-point stability
+#: map on 2 workers, best / median of 10 against the local pool's 0.465 / 0.522 s: 43
+#: batches of 16 down to 1 took 0.62 / 0.72 s, 18 batches of 32 down to 8 0.47 / 0.57 s.
+DASK_BATCHES = {"per_worker": 2, "smallest": 8, "largest": 32}
+
+
+def batches(points: list[Point], workers: int, *, per_worker: int = BATCHES_PER_WORKER,
+            smallest: int = 1, largest: int = MAX_BATCH) -> list[list[Point]]:
+    """The points in batches that mix the plan and shrink towards the end: each takes
+    1/(per_worker x workers) of what is left, between `smallest` and `largest` points."""
+    stride = max(1, math.ceil(len(points) / largest))
     order = [p for j in range(stride) for p in points[j::stride]]
     out: list[list[Point]] = []
     start = 0
     while start < len(order):
         left = len(order) - start
-        size = max(1, min(MAX_BATCH, math.ceil(left / (max(workers, 1) * BATCHES_PER_WORKER))))
+        size = math.ceil(left / (max(workers, 1) * per_worker))
+        size = max(smallest, min(largest, size))
         out.append(order[start:start + size])
         start += size
     return out
@@ -93,7 +104,7 @@ def run_dask(sweep: Sweep, points: list[Point], address: str) -> Iterator[dict]:
         if workers == 0:
             raise ClusterError(f"the Dask scheduler at {address} has no workers")
         futures = [client.submit(run_batch, sweep, b, pure=False)
-                   for b in batches(points, workers)]
+                   for b in batches(points, workers, **DASK_BATCHES)]
         try:
             for future in as_completed(futures, loop=client.loop, raise_errors=False):
                 try:
