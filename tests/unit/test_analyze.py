@@ -247,7 +247,9 @@ def test_unknown_ids_are_counted(tmp_path: Path) -> None:
     rob = a.report.to_json()["robustness"]
     assert rob["unknown_ids"] == {"0x123": 2, "0x18ff0001x": 1, "0x7ff (remote/FD)": 1}
     assert rob["unknown_frames"] == 4
-    assert "0x123 x2" in format_report(a)
+    text = format_report(a)
+    assert "0x123: 2" in text and "0x18ff0001 (29-bit): 1" in text
+    assert "0x7ff (remote/FD): 1" in text
     assert a.rebuilt.trace.length == 20  # the rest is analysed
 
 

@@ -188,7 +188,7 @@ def format_report(a: Analysis) -> str:
     issues = []
     if rob.unknown_ids:
         issues.append("frames with IDs not in the DBC: " + ", ".join(
-            f"{k} x{v}" for k, v in rob.unknown_ids.items()))
+            f"{_id_text(k)}: {v}" for k, v in rob.unknown_ids.items()))
     if rob.error_frames:
         issues.append(f"{rob.error_frames} error frames")
     if rob.truncated_last_line:
@@ -253,6 +253,14 @@ def write_figures(a: Analysis, out: Path,
 
     return draw_figures(figure_jobs(a, out), progress=progress, workers=workers,
                         beside=beside)
+
+
+def _id_text(key: str) -> str:
+    """An analysis.json ID key for people: 0x00000100x (29-bit) -> 0x00000100 (29-bit)."""
+    base, _, rest = key.partition(" ")
+    if base.endswith("x"):
+        base = f"{base[:-1]} (29-bit)"
+    return f"{base} {rest}" if rest else base
 
 
 def figure_jobs(a: Analysis, out: Path) -> list:
