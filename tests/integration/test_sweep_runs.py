@@ -224,3 +224,56 @@ values = [0.001, 0.003]
     rows = _read_csv(tmp_path / "emb" / "results.csv")
     assert result.counts == {"ok": 1, "unstable": 1, "failed": 0}
     assert rows[1]["reason"].startswith("runaway at t = 0.021 s, carriage 3: |v| = ")
+
+
+def test_a_sweep_over_simcan_bit_rates_is_the_timed_harness_point_by_point(tmp_path):
+    """bus.bitrate sweeps simcan's bit rate: each point is `run_timed` at that rate (its
+    metrics are those of the direct run), late commands and the bus load are collected,
+    and the pool gives the table one worker gives."""
+    from hil.harness.timed import TimedBusOptions, run_timed
+    from hil.results.metrics import compute_metrics
+    from hil.sweep.points import plan, point_scenario
+
+    text = """
+name = "bitrates"
+base = "case1"
+metrics = ["max_abs_dl_m", "late_commands", "bus_load"]
+[harness]
+kind = "embedded"
+bus = "simcan,compute_time=2e-5"
+diagnostics = false
+[set]
+"run.end" = 0.05
+[[axis]]
+key = "run.dt"
+values = [0.001, 0.01]
+[[axis]]
+key = "bus.bitrate"
+values = [0, 500000]
+"""
+    sweep = load_sweep_text(text, "bitrates.toml")
+    run_sweep(sweep, tmp_path / "one", workers=1, figures=False, progress=False)
+    run_sweep(sweep, tmp_path / "two", workers=2, figures=False, progress=False)
+    one = (tmp_path / "one" / "results.csv").read_bytes()
+    assert one == (tmp_path / "two" / "results.csv").read_bytes()
+    rows = _read_csv(tmp_path / "one" / "results.csv")
+    assert [(r["run.dt"], r["bus.bitrate"]) for r in rows] == [
+        ("0.001", "0"), ("0.001", "500000"), ("0.01", "0"), ("0.01", "500000")]
+    assert all(r["status"] == "ok" for r in rows)
+    by = {(float(r["run.dt"]), int(r["bus.bitrate"])): r for r in rows}
+    assert by[0.001, 0]["late_commands"] == "0" and by[0.001, 0]["bus_load"] == ""
+    assert int(by[0.001, 500000]["late_commands"]) > 0  # 18 frames a ms do not fit 500k
+    assert by[0.01, 500000]["late_commands"] == "0"  # 10 ms does
+    assert 0 < float(by[0.01, 500000]["bus_load"]) < 1
+    for point in plan(sweep):  # the same numbers as the harness run directly
+        dt, bitrate = (v for _, v in point.params)
+        scenario = point_scenario(sweep, point)
+        run = run_timed(scenario, None, diagnostics=False,
+                        options=TimedBusOptions(bitrate=bitrate, compute_time=2e-5))
+        m = compute_metrics(run.trace, scenario=scenario.name, harness="embedded",
+                            dt=scenario.dt, events=scenario.events,
+                            band=(scenario.gains.theta1, scenario.gains.theta2),
+                            decel=scenario.curve.decel)
+        row = by[dt, bitrate]
+        assert float(row["max_abs_dl_m"]) == max(m.max_abs_dl_m)
+        assert int(row["late_commands"]) == sum(run.plant.timing.deadline_misses.values())

@@ -161,6 +161,23 @@ def test_fd_frames_need_a_data_bit_rate() -> None:
         TimedBusOptions.from_spec({"bitrate": 500_000, "frames": "xl"})
 
 
+def test_numbers_in_exponent_notation_are_numbers_and_bad_ones_are_named() -> None:
+    """python-can's option casting leaves "2e-5" and "1e6" strings (`--bus
+    simcan,compute_time=2e-5` crashed on a comparison of str and int)."""
+    from bus.factory import parse_bus_spec
+
+    opts = TimedBusOptions.from_spec(
+        parse_bus_spec("simcan,bitrate=1e6,compute_time=2e-5,data_bitrate=2e6").options)
+    assert (opts.bitrate, opts.compute_time, opts.data_bitrate) == (1_000_000, 2e-5, 2_000_000)
+    assert isinstance(opts.bitrate, int) and isinstance(opts.data_bitrate, int)
+    for spec, name in (("simcan,compute_time=abc", "compute_time"),
+                       ("simcan,bitrate=5e5x", "bitrate"),
+                       ("simcan,bitrate=1.5e5", "bitrate"),
+                       ("simcan,data_bitrate=0", "data_bitrate")):
+        with pytest.raises(ValueError, match=name):
+            TimedBusOptions.from_spec(parse_bus_spec(spec).options)
+
+
 def test_a_ready_heartbeat_destroyed_at_start_up_is_sent_again() -> None:
     """Bus errors on ECU3's first ECU_Status frames take it bus-off, so its READY never
     reaches the plant; after the recovery the ECU repeats READY every ANNOUNCE_PERIOD_S

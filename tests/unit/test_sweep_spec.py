@@ -104,7 +104,7 @@ def _bad(replace_from, replace_to):
     (_bad('name = "mini"', 'name = "mini"\nmetric = []'), "metric", "unknown key (did you "
      "mean 'metrics'?)"),
     (_bad("[set]", '[harness]\nkind = "embedded"\nbus = "socketcan:vcan0"\n\n[set]'),
-     "harness.bus", "in-process virtual bus"),
+     "harness.bus", "in-process bus (virtual, or simcan"),
     (_bad("[set]", '[harness]\nkind = "hardware"\n\n[set]'), "harness.kind",
      'expected "reference" or "embedded"'),
     (_bad("linear = {", 'random = { dist = "normal", mean = 1.0, std = 0.1 }\nx = {'),
@@ -114,6 +114,21 @@ def _bad(replace_from, replace_to):
      "monte_carlo.samples", "a random axis needs"),
     (_bad('key = "run.dt"', 'key = "controller.alpha1"'), "axis[1].key", "swept twice"),
     (GOOD.replace("[[axis]]", "[[axes]]"), "axes", "unknown key (did you mean 'axis'?)"),
+    # simcan: its options are checked; bus.bitrate and the bus metrics need it
+    (_bad("[set]", '[harness]\nkind = "embedded"\nbus = "simcan,bitrat=5"\n\n[set]'),
+     "harness.bus", "unknown simcan option 'bitrat'"),
+    (_bad("[set]", '[harness]\nkind = "embedded"\nbus = "simcan:c0"\n\n[set]'),
+     "harness.bus", "drop the channel"),
+    (_bad('key = "run.dt"', 'key = "bus.bitrate"'), "axis[1].values",
+     'needs [harness] kind = "embedded" and bus = "simcan"'),
+    (_bad('"run.end" = 0.05', '"run.end" = 0.05\n"bus.bitrate" = -5')
+     .replace("[set]", '[harness]\nkind = "embedded"\nbus = "simcan"\n\n[set]'),
+     "set.bus.bitrate", "a whole number >= 0"),
+    (_bad('metrics = ["max_abs_dl_m",', 'metrics = ["late_commands",'), "metrics[0]",
+     'a metric of the bus: it needs [harness] kind = "embedded"'),
+    (_bad('metrics = ["max_abs_dl_m",', 'metrics = ["bus_load",')
+     .replace("[set]", '[harness]\nkind = "embedded"\n\n[set]'), "metrics[0]",
+     'needs [harness] bus = "simcan"'),
 ])
 def test_bad_sweep_files_name_file_key_and_reason(tmp_path, text, key, reason):
     path = tmp_path / "bad-sweep.toml"

@@ -95,12 +95,27 @@ class TimedBusOptions:
         values = dict(options)
         if values.get("bitrate") in ("ideal", None):
             values["bitrate"] = 0
+        for name in ("bitrate", "data_bitrate", "compute_time"):  # python-can's casting
+            value = values.get(name)  # leaves "2e-5" and "1e6" strings
+            if isinstance(value, str):
+                try:
+                    number = float(value)
+                except ValueError:
+                    raise ValueError(f"{name} must be a number, got {value!r}") from None
+                values[name] = (int(number) if name != "compute_time" and number.is_integer()
+                                else number)
         if "tx_buffers" in values:
             values["tx_buffers"] = tx_buffers_option(values["tx_buffers"])
         made = cls(**values)
         if not isinstance(made.bitrate, int) or made.bitrate < 0:
             raise ValueError(f"bitrate must be a whole number of bit/s >= 0, got {made.bitrate!r}")
-        if not 0 <= made.compute_time < 1:
+        if made.data_bitrate is not None and (not isinstance(made.data_bitrate, int)
+                                              or made.data_bitrate <= 0):
+            raise ValueError("data_bitrate must be a whole number of bit/s > 0, got "
+                             f"{made.data_bitrate!r}")
+        if (isinstance(made.compute_time, bool)
+                or not isinstance(made.compute_time, (int, float))
+                or not 0 <= made.compute_time < 1):
             raise ValueError(f"compute_time must be in [0, 1) s, got {made.compute_time!r}")
         if made.frames not in ("classic", "fd"):
             raise ValueError(f"frames must be 'classic' or 'fd', got {made.frames!r}")

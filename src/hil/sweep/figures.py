@@ -21,7 +21,7 @@ from matplotlib.colors import LogNorm
 from matplotlib.patches import Patch, Rectangle
 
 from ecu.stability import stability_ratio
-from hil.sweep.pointmetrics import METRICS
+from hil.sweep.pointmetrics import BUS_METRICS, METRICS
 from hil.sweep.points import FAILED, OK, UNSTABLE, Point, point_scenario
 from hil.sweep.spec import Axis, Sweep
 from hil.sweep.stats import left_band, wilson
@@ -40,6 +40,7 @@ AXIS_LABELS = {
     "curve.v0_kmh": ("initial speed v*(0)", "km/h", 1.0),
     "curve.decel_kmh_per_s": ("desired deceleration a_r", "km/(h·s)", 1.0),
     "train.stiffness": ("coupler stiffness κ", "N/m", 1.0),
+    "bus.bitrate": ("CAN bit rate (0: ideal)", "kbit/s", 1e-3),
 }
 #: Axis keys the bound depends on, and the name of the quantity in it
 BOUND_KEYS = {"run.dt": "dt", "controller.alpha1": "alpha1", "controller.k": "k",
@@ -52,7 +53,7 @@ def axis_label(key: str) -> tuple[str, float]:
 
 
 def metric_label(name: str) -> str:
-    m = METRICS[name]
+    m = METRICS.get(name) or BUS_METRICS[name]
     return f"{m.label} [{m.unit}]" if m.unit else m.label
 
 

@@ -82,6 +82,30 @@ METRICS: dict[str, MetricDef] = {
 SCENARIO_METRICS = ("stability_ratio", "alpha1")
 
 
+@dataclass(frozen=True)
+class BusMetricDef:
+    """A metric of the bus run itself (`hil.harness.lifecycle.BusRun`), not of its trace:
+    the embedded harness only; `timed`: simcan's (a bus in virtual time) only."""
+
+    unit: str
+    label: str
+    get: Callable[[Any], Any]
+    timed: bool = False
+
+
+def _late_commands(run: Any) -> int:
+    return sum(run.plant.timing.deadline_misses.values())
+
+
+BUS_METRICS: dict[str, BusMetricDef] = {
+    # commands that missed their cycle's actuation instant (the plant held the last one)
+    "late_commands": BusMetricDef("", "late commands, all ECUs", _late_commands),
+    "bus_load": BusMetricDef("", "bus load (busy time / time), simcan",
+                             lambda run: run.timed.bus_load if run.timed else None,
+                             timed=True),
+}
+
+
 def clean(value: Any) -> Value:
     """A JSON-safe number: booleans as 0/1, NaN and inf as None (strict JSON has neither)."""
     if value is None:
@@ -94,11 +118,16 @@ def clean(value: Any) -> Value:
     return value if math.isfinite(value) else None
 
 
-def extract(names: tuple[str, ...], metrics: Metrics | None, scenario: Scenario | None
-            ) -> dict[str, Value]:
-    """The named metrics of one point; None where the run gave none (it did not finish)."""
+def extract(names: tuple[str, ...], metrics: Metrics | None, scenario: Scenario | None,
+            run: Any = None) -> dict[str, Value]:
+    """The named metrics of one point; None where the run gave none (it did not finish).
+    `run`: the point's BusRun (the embedded harness), for `BUS_METRICS`."""
     out: dict[str, Value] = {}
     for name in names:
+        if name in BUS_METRICS:
+            ok = run is not None and metrics is not None
+            out[name] = clean(BUS_METRICS[name].get(run)) if ok else None
+            continue
         if scenario is None or (metrics is None and name not in SCENARIO_METRICS):
             out[name] = None
             continue

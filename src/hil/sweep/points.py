@@ -23,7 +23,7 @@ from hil.harness.errors import RunawayError, describe
 from hil.results.metrics import compute_metrics
 from hil.scenario import Scenario, ScenarioError, load_text
 from hil.sweep.pointmetrics import extract
-from hil.sweep.spec import CARRIAGES_KEY, Sweep, dumps_toml, set_key
+from hil.sweep.spec import BITRATE_KEY, CARRIAGES_KEY, Sweep, dumps_toml, set_key
 
 OK, UNSTABLE, FAILED = "ok", "unstable", "failed"
 
@@ -81,6 +81,8 @@ def point_scenario(sweep: Sweep, point: Point) -> Scenario:
         if key == CARRIAGES_KEY:
             carriages = value
             continue
+        if key == BITRATE_KEY:  # the harness', applied in _run_trace
+            continue
         try:
             set_key(doc, key, value)
         except ValueError as exc:
@@ -101,8 +103,18 @@ def point_scenario(sweep: Sweep, point: Point) -> Scenario:
     return scenario
 
 
-def _run_trace(sweep: Sweep, scenario: Scenario):
-    """The harness's trace; raises RunawayError, RunFailed or anything else."""
+def point_bitrate(sweep: Sweep, point: Point) -> int | None:
+    """The point's simcan bit rate: its bus.bitrate axis value, or [set]'s, or None (the
+    harness' bus spec decides)."""
+    for key, value in point.params:
+        if key == BITRATE_KEY:
+            return int(value)
+    return sweep.bitrate
+
+
+def _run_trace(sweep: Sweep, scenario: Scenario, point: Point):
+    """(the harness's trace, its BusRun or None); raises RunawayError, RunFailed or
+    anything else."""
     if sweep.harness.kind == "reference":
         from hil.harness.reference import run_reference
 
@@ -111,15 +123,23 @@ def _run_trace(sweep: Sweep, scenario: Scenario):
             from hil.harness.links import QuantisedLink
 
             link = QuantisedLink(scenario.n)
-        return run_reference(scenario, link=link)
+        return run_reference(scenario, link=link), None
     from hil.harness.embedded import run_embedded
     from hil.harness.errors import RunFailed
     from hil.harness.reference import runaway_of
 
-    channel = sweep.harness.bus.partition(":")[2] or None
     try:
-        return run_embedded(scenario, None, channel=channel,
-                            diagnostics=sweep.harness.diagnostics).trace
+        if sweep.harness.timed:
+            from hil.harness.timed import run_timed
+
+            options = sweep.harness.timed_options(point_bitrate(sweep, point))
+            run = run_timed(scenario, None, options=options,
+                            diagnostics=sweep.harness.diagnostics)
+        else:
+            channel = sweep.harness.bus.partition(":")[2] or None
+            run = run_embedded(scenario, None, channel=channel,
+                               diagnostics=sweep.harness.diagnostics)
+        return run.trace, run
     except RunFailed as exc:  # a bus run that ran away is an unstable point, as a reference's
         if isinstance(exc.cause, RunawayError):  # the plant's recorder caught it
             raise exc.cause from exc
@@ -134,11 +154,11 @@ def _run_trace(sweep: Sweep, scenario: Scenario):
 def run_point(sweep: Sweep, point: Point) -> dict:
     """One point's record: parameters, status, reason and metrics (never raises)."""
     scenario: Scenario | None = None
-    metrics = None
+    metrics = run = None
     status, reason = OK, ""
     try:
         scenario = point_scenario(sweep, point)
-        trace = _run_trace(sweep, scenario)
+        trace, run = _run_trace(sweep, scenario, point)
         harness = "reference" if sweep.harness.kind == "reference" else "embedded"
         metrics = compute_metrics(trace, scenario=scenario.name, harness=harness,
                                   dt=scenario.dt, events=scenario.events,
@@ -150,7 +170,7 @@ def run_point(sweep: Sweep, point: Point) -> dict:
         status, reason = FAILED, f"{type(exc).__name__}: {describe(exc)}"
     return {"id": point.id, "index": point.index, "sample": point.sample,
             "params": [[k, v] for k, v in point.params], "status": status, "reason": reason,
-            "metrics": extract(sweep.metrics, metrics, scenario)}
+            "metrics": extract(sweep.metrics, metrics, scenario, run)}
 
 
 def run_batch(sweep: Sweep, batch: list[Point]) -> list[dict]:

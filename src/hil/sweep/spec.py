@@ -28,9 +28,14 @@ from bus.factory import parse_bus_spec
 from bus.layout import MAX_CARRIAGES, MIN_CARRIAGES
 from ecu.controller import ControllerGains, TermSwitches
 from hil.scenario import ScenarioError, builtin_names, load_scenario, load_text
-from hil.sweep.pointmetrics import METRICS
+from hil.sweep.pointmetrics import BUS_METRICS, METRICS
 
 CARRIAGES_KEY = "train.carriages"  # applied with Scenario.with_carriages (lists follow n)
+#: The simcan bus' bit rate (bit/s, 0: ideal): not a scenario key but the harness', so that
+#: a sweep can ask which bit rate (and cycle) the law survives. Needs bus = "simcan".
+BITRATE_KEY = "bus.bitrate"
+#: Keys a sweep sets without the scenario loader
+SWEEP_KEYS = (CARRIAGES_KEY, BITRATE_KEY)
 DISTRIBUTIONS = {"uniform": ("low", "high"), "normal": ("mean", "std"),
                  "lognormal": ("mean", "sigma")}
 
@@ -65,8 +70,24 @@ class Axis:
 class Harness:
     kind: str = "reference"  # reference | embedded
     quantised: bool = False  # reference: controllers see what the frames would carry
-    bus: str = "virtual"  # embedded: python-can's virtual bus, in the worker process
+    # embedded: python-can's virtual bus ("virtual") or CAN in virtual time ("simcan,
+    # bitrate=..."), either in the worker process, a bus of its own for every point
+    bus: str = "virtual"
     diagnostics: bool = True  # embedded: ECUs send their ECU_Diag frames
+
+    @property
+    def timed(self) -> bool:
+        """The embedded harness on simcan (`hil.harness.timed`)."""
+        return self.kind == "embedded" and parse_bus_spec(self.bus).interface == "simcan"
+
+    def timed_options(self, bitrate: int | None = None):  # -> TimedBusOptions
+        """simcan's options from `bus`, with `bitrate` (a point's bus.bitrate) if given."""
+        from dataclasses import replace
+
+        from hil.harness.timed import TimedBusOptions
+
+        options = TimedBusOptions.from_spec(parse_bus_spec(self.bus).options)
+        return options if bitrate is None else replace(options, bitrate=bitrate)
 
 
 @dataclass(frozen=True)
@@ -85,6 +106,7 @@ class Sweep:
     seed: int = 0
     stable_margin: float | None = None  # [stable_gains]: α1 capped to margin · the bound
     carriages: int | None = None  # train.carriages from [set], applied like an axis value
+    bitrate: int | None = None  # bus.bitrate from [set], applied like an axis value
 
     @property
     def grid_axes(self) -> tuple[Axis, ...]:
@@ -105,7 +127,8 @@ class Sweep:
                                             for a in self.axes],
             "metrics": list(self.metrics), "harness": self.harness.__dict__,
             "samples": self.samples, "seed": self.seed, "stable": self.stable_margin,
-            "carriages": self.carriages,
+            "carriages": self.carriages, **({"bitrate": self.bitrate}
+                                            if self.bitrate is not None else {}),
         }, sort_keys=True, default=repr)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -316,17 +339,25 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
     metrics = top.get("metrics", list)
     if not metrics:
         raise top.fail("metrics", "empty: name at least one metric")
+    known = {**METRICS, **BUS_METRICS}
     for i, m in enumerate(metrics):
-        if m not in METRICS:
-            raise top.fail(f"metrics[{i}]", f"unknown metric {m!r}" + suggest(str(m), METRICS)
-                           + f" (known: {', '.join(METRICS)})")
+        if m not in known:
+            raise top.fail(f"metrics[{i}]", f"unknown metric {m!r}" + suggest(str(m), known)
+                           + f" (known: {', '.join(known)})")
     if len(set(metrics)) != len(metrics):
         raise top.fail("metrics", "names a metric twice")
 
     harness = _harness(_Table(source, top.get("harness", dict, {}), "harness."))
+    for i, m in enumerate(metrics):
+        bus_metric = BUS_METRICS.get(m)
+        if bus_metric is not None and (harness.kind != "embedded"
+                                       or (bus_metric.timed and not harness.timed)):
+            needs = "bus = \"simcan\"" if bus_metric.timed else "kind = \"embedded\""
+            raise top.fail(f"metrics[{i}]", f"{m!r} is a metric of the bus: it needs "
+                                            f"[harness] {needs}")
 
     fixed = _Table(source, _flatten(top.get("set", dict, {})), "set.")
-    carriages = None
+    carriages = bitrate = None
     for key in list(fixed.table):
         value = fixed.get(key, (int, float, str, bool, list))
         try:
@@ -335,6 +366,9 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
             raise fixed.fail(key, str(exc)) from exc
         if key == CARRIAGES_KEY:
             carriages = _carriages(fixed, key, value)
+            continue
+        if key == BITRATE_KEY:
+            bitrate = _bitrate(fixed, key, value, harness)
             continue
         _probe(source, f"set.{key}", base_doc, base_keys, key, value)
         set_key(base_doc, key, value)
@@ -371,8 +405,16 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
     for i, a in enumerate(axes):
         if a.key in seen:
             raise SweepError(source, f"axis[{i}].key", f"'{a.key}' is swept twice")
-        if a.key == CARRIAGES_KEY and carriages is not None:
+        if ((a.key == CARRIAGES_KEY and carriages is not None)
+                or (a.key == BITRATE_KEY and bitrate is not None)):
             raise SweepError(source, f"axis[{i}].key", f"'{a.key}' is also in [set]")
+        if a.key == BITRATE_KEY:
+            axis_table = _Table(source, raw_axes[i], f"axis[{i}].")
+            if a.random:
+                raise axis_table.fail("random", f"{a.key} takes whole bit rates: use values "
+                                                "or linear with a step")
+            for v in a.values:
+                _bitrate(axis_table, "values", v, harness)
         seen.add(a.key)
     if any(a.random for a in axes) and samples < 1:
         raise SweepError(source, "monte_carlo.samples",
@@ -382,7 +424,8 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
     top.finish(TOP_KEYS)
     return Sweep(name=name, description=description, source=source, base_name=base_name,
                  base_doc=base_doc, axes=tuple(axes), metrics=tuple(metrics), harness=harness,
-                 samples=samples, seed=seed, stable_margin=margin, carriages=carriages)
+                 samples=samples, seed=seed, stable_margin=margin, carriages=carriages,
+                 bitrate=bitrate)
 
 
 def _flatten(table: dict, prefix: str = "") -> dict:
@@ -422,15 +465,38 @@ def _harness(t: _Table) -> Harness:
         spec = parse_bus_spec(bus)
     except InputError as exc:
         raise t.fail("bus", str(exc)) from exc
-    if spec.interface != "virtual" or spec.options:
+    if spec.interface == "simcan":
+        if spec.channel is not None:
+            raise t.fail("bus", f"{bus!r}: every point runs on a simcan bus of its own; "
+                                "drop the channel")
+        from hil.harness.timed import TimedBusOptions
+
+        try:
+            TimedBusOptions.from_spec(spec.options)
+        except ValueError as exc:
+            raise t.fail("bus", f"{bus!r}: {exc}") from exc
+    elif spec.interface != "virtual" or spec.options:
         raise t.fail("bus", f"{bus!r}: a sweep runs each point on its worker's own "
-                            "in-process virtual bus; an OS-level bus would be shared by the "
-                            "parallel points (run those one by one with `hil run`)")
+                            "in-process bus (virtual, or simcan with its options); an "
+                            "OS-level bus would be shared by the parallel points (run those "
+                            "one by one with `hil run`)")
     if kind == "reference" and "bus" in t.table:
         raise t.fail("bus", "the reference harness has no bus (kind = \"embedded\" has)")
     if kind == "embedded" and quantised:
         raise t.fail("quantised", "the embedded harness always carries frame values")
     return Harness(kind, quantised, bus, diagnostics)
+
+
+def _bitrate(t: _Table, key: str, value: Any, harness: Harness) -> int:
+    if not harness.timed:
+        raise t.fail(key, f"{BITRATE_KEY} is simcan's: it needs [harness] kind = "
+                          "\"embedded\" and bus = \"simcan\"")
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise t.fail(key, f"expected a bit rate in bit/s, a whole number >= 0 (0: ideal), "
+                          f"got {value!r}")
+    return value
 
 
 def _carriages(t: _Table, key: str, value: Any) -> int:
@@ -442,7 +508,7 @@ def _carriages(t: _Table, key: str, value: Any) -> int:
 
 def _probe(source: str, where: str, doc: dict, keys: list[str], key: str, value: Any) -> None:
     """Refuse `key` unless the scenario loader knows it (a wrong value is a point's fault)."""
-    if key == CARRIAGES_KEY:
+    if key in SWEEP_KEYS:
         return
     trial = copy.deepcopy(doc)
     try:
@@ -489,6 +555,8 @@ def _axis(t: _Table, doc: dict, keys: list[str]) -> Axis:
             _carriages(t, "values", v)
         if axis.random:
             raise t.fail("random", f"{key} takes integers: use values or linear with a step")
+        return axis
+    if key == BITRATE_KEY:  # checked against the harness by the caller
         return axis
     probe = axis.values[0] if axis.values else _mean(axis)
     _probe(t.source, f"{t.prefix}key", doc, keys, key, probe)
