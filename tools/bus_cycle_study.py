@@ -1,10 +1,10 @@
 """What the paper's 1 ms cycle does on a real bus: the study behind docs/interface.md,
 "What the paper's 1 ms cycle does on a real bus", and its figures.
 
-Why a script and not a `hil sweep` study: a sweep's axes are scenario keys and its
-harnesses are the bus-free reference and python-can's virtual bus; the questions here are
-about the bus (its bit rate, CAN FD, the diagnostics) and what the plant saw of it
-(deadline misses, command delays), which a sweep point does not record.
+`hil sweep bus-cycle` maps the classic-CAN part (cycle × bit rate on simcan, late
+commands, bus load; docs/sweep.md). This script goes further than a sweep point: CAN FD
+with a data phase, the diagnostics on and off, the command delays the plant saw, the
+shortest feasible cycle against the response-time analysis, and the figures.
 
 Every run is the timed harness of `hil run` (simcan in virtual time, transmit buffers per
 PDU, commands applied at 0.8·dt or held), so each point is also one command line, which

@@ -58,8 +58,8 @@ SEND_TYPES = ["Cyclic", "Spontaneous", "CyclicIfActive", "CyclicAndSpontaneous",
 CONTROL_CYCLE_MS = round(ANNOUNCE_PERIOD_S * 1000)
 STATUS_CYCLE_MS = CONTROL_CYCLE_MS
 FLOAT_LIMIT = 1e9
-SCALE_SPEED = 1e-4
-SCALE_POSITION = 1e-4
+SCALE_SPEED = layout.SCALE_SPEED
+SCALE_POSITION = layout.SCALE_POSITION
 
 _DEF_CYCLE = DbcAttributeDefinition(
     "GenMsgCycleTime", default_value=0, kind="BO_", type_name="INT", minimum=0, maximum=65535
@@ -198,9 +198,9 @@ def _kinematics(receivers: list[str], source: str) -> list[Signal]:
         _uint("Cycle", 12, 7, receivers, "Cycle number modulo 128 the values belong to."),
         _uint("AdhesionLimited", 19, 1, receivers,
               "1: the brake force of the last period fell short of the demand (WSP acting)."),
-        _scaled("Velocity", 20, 20, SCALE_SPEED, "m/s", receivers,
+        _scaled("Velocity", 20, layout.SPEED_BITS, SCALE_SPEED, "m/s", receivers,
                 f"Velocity of {source}, positive forward."),
-        _scaled("Position", 40, 24, SCALE_POSITION, "m", receivers,
+        _scaled("Position", 40, layout.POSITION_BITS, SCALE_POSITION, "m", receivers,
                 f"Position of {source} from the run's origin, positive forward."),
     ]
 

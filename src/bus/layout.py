@@ -7,6 +7,7 @@ so a renamed message breaks at import time, not on the bus.
 
 from __future__ import annotations
 
+from decimal import Decimal
 from enum import IntEnum
 
 MIN_CARRIAGES = 2
@@ -122,6 +123,15 @@ DIAG_SIGNALS: dict[DiagIndex, str] = {
     DiagIndex.U_DISTURBANCE: "UDisturbance",
 }
 
+
+#: Velocity and Position in sensor and state frames: signed fixed point of these widths
+#: and scales (bus.dbcgen writes them into the DBC).
+SPEED_BITS, SCALE_SPEED = 20, 1e-4
+POSITION_BITS, SCALE_POSITION = 24, 1e-4
+#: The largest |Velocity| a frame carries, m/s (52.4287 m/s, 188.7 km/h): a plant state
+#: beyond it cannot be sent, so the runaway detector stops a run there
+#: (hil.harness.runaway).
+SPEED_MAX = float(Decimal((1 << (SPEED_BITS - 1)) - 1) * Decimal(repr(SCALE_SPEED)))
 
 #: Width of the Cycle field: sensor/state frames carry cycle mod 128, command/diag mod 256.
 SENSOR_CYCLE_BITS = 7

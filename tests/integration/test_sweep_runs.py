@@ -277,3 +277,31 @@ values = [0, 500000]
         row = by[dt, bitrate]
         assert float(row["max_abs_dl_m"]) == max(m.max_abs_dl_m)
         assert int(row["late_commands"]) == sum(run.plant.timing.deadline_misses.values())
+
+
+def test_a_bus_that_cannot_keep_the_cycle_makes_the_law_run_away_on_the_cause(tmp_path):
+    """case 1 at 10 ms (α1 capped to the bound) on 250 kbit/s: the bus is 94 % busy, some
+    commands come late and are held, and the loop diverges. The run stops on the runaway
+    (a speed no sensor frame carries), not on the frame that could not be encoded, and
+    counts as unstable; at 500 kbit/s nothing is late and it is stable."""
+    from bus.layout import SPEED_MAX
+
+    text = (resources_text("bus-cycle")
+            .replace('"run.end" = 2.0', '"run.end" = 0.1')
+            .replace("values = [0.001, 0.002, 0.005, 0.01]", "values = [0.01]")
+            .replace("values = [0, 125000, 250000, 500000, 1000000]",
+                     "values = [250000, 500000]"))
+    run_sweep(load_sweep_text(text, "bus-cycle.toml"), tmp_path / "bc", workers=1,
+              figures=False, progress=False)
+    slow, fast = _read_csv(tmp_path / "bc" / "results.csv")
+    assert slow["status"] == "unstable", slow
+    assert "runaway at t = " in slow["reason"]
+    assert f"exceeds {SPEED_MAX:.4g} m/s (the most a sensor frame's Velocity carries)" in \
+        slow["reason"]
+    assert fast["status"] == "ok" and fast["late_commands"] == "0"
+
+
+def resources_text(name: str) -> str:
+    from importlib import resources
+
+    return (resources.files("hil.sweep") / "builtin" / f"{name}.toml").read_text("utf-8")

@@ -324,3 +324,18 @@ def test_a_frame_of_start_values_fails_its_e2e_check() -> None:
         if e2e_crc(message.dbc.attributes["E2EDataID"].value, data) == data[0]:
             passing.append(message.name)
     assert passing == ["ECU_State_44"]
+
+
+def test_the_runaway_detector_knows_the_velocity_range_of_the_frames():
+    """bus.layout.SPEED_MAX is the DBC's Velocity maximum, and the runaway speed never
+    exceeds it: a bus run would otherwise stop on the frame, not on the runaway."""
+    from bus.dbcgen import build_database
+    from hil.harness.runaway import runaway_speed
+    from hil.scenario import load_scenario
+
+    db = build_database(6)
+    for name in ("PLANT_Sensor_1", "ECU_State_3"):
+        velocity = db.get_message_by_name(name).get_signal_by_name("Velocity")
+        assert velocity.maximum == layout.SPEED_MAX and velocity.minimum < -layout.SPEED_MAX
+    case1 = load_scenario("case1")  # 90 km/h: 2 x 25 + 10 m/s = 60 > 52.4
+    assert runaway_speed(case1) == layout.SPEED_MAX

@@ -30,7 +30,9 @@ linear = { start = 0.0005, stop = 0.001, num = 3 }
 
 
 def test_builtin_studies_load_and_plan():
-    assert {"stability-map", "train-length"} <= set(builtin_sweeps())
+    assert {"stability-map", "train-length", "bus-cycle"} <= set(builtin_sweeps())
+    bus_cycle = load_sweep("bus-cycle")
+    assert bus_cycle.harness.timed and len(plan(bus_cycle)) == 20
     smap = load_sweep("stability-map")
     points = plan(smap)
     assert len(points) == 400 and [a.key for a in smap.axes] == ["run.dt", "controller.alpha1"]

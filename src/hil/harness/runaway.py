@@ -6,7 +6,11 @@ step produced; it raises `RunawayError` naming the time, the carriage and the ca
 first step whose new state is non-finite or leaves the physical range. The range is wide
 on purpose, so that no physical transient meets it:
 - speed: |v| below 2 × the highest initial speed (train or curve) + 10 m/s; a train that
-  brakes cannot legitimately double its speed, nor reverse that fast;
+  brakes cannot legitimately double its speed, nor reverse that fast; and below what a
+  sensor frame's Velocity carries (`bus.layout.SPEED_MAX`, 52.4 m/s = 189 km/h), which
+  is lower for trains that start above 76 km/h: a bus run cannot send such a state, and
+  would otherwise stop on the frame ("PLANT_Sensor_4.Velocity: 55.6 outside [...]")
+  instead of on the cause, and the reference at another step;
 - couplers: |Δl| below 1 m; the band is ±1 cm and a real draw gear travels about 0.1 m
   (case1-dry-rail peaks at 0.37 m; case1-metro, whose initial speeds differ by up to
   8.5 km/h on 80 kN/m couplers, at 0.55 m).
@@ -22,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from bus.layout import SPEED_MAX
 from hil.harness.errors import RunawayError
 from hil.results.trace import Trace
 from hil.scenario import Scenario
@@ -34,7 +39,14 @@ RUNAWAY_DEFORMATION = 1.0  # m, |Δl| of any coupler
 def runaway_speed(scenario: Scenario) -> float:
     """The speed (m/s) beyond which a run of `scenario` counts as running away."""
     top = max([abs(v) for v in scenario.v0] + [abs(scenario.curve.v0)])
-    return RUNAWAY_SPEED_FACTOR * top + RUNAWAY_SPEED_MARGIN
+    return min(RUNAWAY_SPEED_FACTOR * top + RUNAWAY_SPEED_MARGIN, SPEED_MAX)
+
+
+def _speed_bound(v_limit: float) -> str:
+    """What the speed limit of the message is."""
+    if v_limit == SPEED_MAX:
+        return "the most a sensor frame's Velocity carries"
+    return "2 x the initial top speed + 10 m/s"
 
 
 def runaway_of(scenario: Scenario, t: float, v: Sequence[float], x: Sequence[float],
@@ -59,8 +71,7 @@ def _runaway(t: float, dt: float, v: Sequence[float], x: Sequence[float],
     for i, vi in enumerate(v):
         if abs(vi) >= v_limit:
             return RunawayError(t + dt, i + 1, f"|v| = {abs(vi):.4g} m/s exceeds "
-                                f"{v_limit:.4g} m/s (2 x the initial top speed + 10 m/s)",
-                                trace)
+                                f"{v_limit:.4g} m/s ({_speed_bound(v_limit)})", trace)
     for i, d in enumerate(dl):
         if not abs(d) < RUNAWAY_DEFORMATION:
             return RunawayError(t, i + 1, f"coupler {i + 1}-{i + 2} deviates {d:.4g} m "
