@@ -171,3 +171,24 @@ def test_no_diag_drops_the_diagnostic_frames_and_nothing_else(tmp_path):
     b = Trace.read_csv(without / "trace.csv", [1.0] * 6)
     assert (a.u == b.u).all() and (a.v == b.v).all()  # the control loop is the same
     assert np.isnan(b.phi_hat).all() and not np.isnan(a.phi_hat).any()
+
+
+def test_a_forced_unstable_law_that_the_plant_bounds_is_said_so(tmp_path):
+    """At dt = 3 ms Table 2's law is unstable; forced on the bus its demands pass the
+    plant's bound for ideal actuators (±1500 m/s² × mass), which holds the loop saturated
+    instead of letting it run away as the bus-free reference does: the report says how
+    many commands were bounded, per ECU, and bus_stats.json has them."""
+    from hil.scenario import load_scenario
+
+    text = load_scenario("case1").text.replace("dt = 0.001", "dt = 0.003")
+    assert "dt = 0.003" in text
+    scenario = tmp_path / "case1-3ms.toml"
+    scenario.write_text(text, encoding="utf-8")
+    res = hil("run", str(scenario), "--force", "--end", "0.3", "--out", str(tmp_path / "r"),
+              "--no-figures")
+    assert res.returncode == 0, res.stderr
+    stats = json.loads((tmp_path / "r" / "bus_stats.json").read_text())
+    bounded = stats["faults"]["implausible_commands"]
+    assert sum(bounded.values()) > 0
+    line = next(x for x in res.stdout.splitlines() if "beyond the actuators' limits" in x)
+    assert f"({sum(bounded.values())}, bus_stats.json: faults.implausible_commands)" in line

@@ -16,7 +16,12 @@ on purpose, so that no physical transient meets it:
   8.5 km/h on 80 kN/m couplers, at 0.55 m).
 The reference harness checks after recording the step; the bus harnesses check in the
 plant's recorder (`hil.harness.lifecycle.plant_for`), where the plant's state is, so the
-reference, embedded and processes harnesses stop at the same step with the same message.
+reference, embedded and processes harnesses stop at the same step with the same message,
+as long as the plant takes the commands as they are. It bounds those beyond the
+actuators' limits (`plant.node.force_limits`; ±1500 m/s² × mass for ideal actuators):
+a law that asks more runs saturated on the bus, and may stop later than the bus-free
+reference or not at all (case 1 at 3 ms: the reference runs away at 0.021 s, `hil run
+--force` ends with couplers at 11.6 cm; the report counts the bounded commands).
 The check reads lists the step has already computed (min, max and a sum over n floats):
 about 1 µs of a 110 µs step at n = 6 (docs/performance.md).
 """

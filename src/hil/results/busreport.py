@@ -273,6 +273,12 @@ def format_bus_table(report: BusRunReport) -> str:
         if faults.injected or faults.faults_seen:
             lines.append(f"faults: {len(faults.injected)} injected, {faults.faults_seen} "
                          "frames flagged by the receivers (bus_stats.json: faults)")
+        bounded = {k: v for k, v in faults.implausible_commands.items() if v}
+        if bounded:  # the loop ran saturated on the plant's bound, not on the law alone
+            lines += _wrapped(
+                f"commands beyond the actuators' limits, bounded by the plant "
+                f"({sum(bounded.values())}, bus_stats.json: faults.implausible_commands):",
+                [f"{k} {v}" for k, v in bounded.items()])
         lines += textwrap.wrap(f"verdict: {faults.verdict}", 100, subsequent_indent="  ")
     if report.error:
         lines.append(f"run stopped: {report.error}")
