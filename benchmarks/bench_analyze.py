@@ -1,6 +1,7 @@
 """Speed of `hil analyze` on a capture of at least 1 M frames.
 
-Run: ``python benchmarks/bench_analyze.py [--capture FILE] [--work DIR] [--repeat N]``.
+Run: ``python benchmarks/bench_analyze.py [--capture FILE] [--work DIR] [--repeat N]
+[--wall-clock]``.
 Without ``--capture`` it first makes one: ``hil run case1 --out DIR --no-figures``, the
 whole 25 s of case 1 over the embedded bus, 1 050 090 frames (one to two minutes). It
 then times the command as a user runs it (a fresh interpreter, wall clock, with and
@@ -108,6 +109,29 @@ def stages(capture: Path, out: Path) -> list[tuple[str, float]]:
     return times
 
 
+def with_wall_clock_jitter(capture: Path, out: Path, seed: int = 2) -> Path:
+    """`capture` as a capture on a real bus would stamp it: each cycle (1 ms of its time
+    base) starts 0-60 µs late, its frames follow 4.5 µs apart plus 0-2 µs, the stamps
+    stay increasing and start at a wall-clock epoch. A virtual-time capture's jitter is
+    all 0 and its histograms one bar each; this one's are spread, as `--mode realtime`'s
+    or a vcan capture's, and cost the jitter figure more."""
+    import random
+
+    rng = random.Random(seed)
+    base, last_cycle, start, pos, previous = 1766370000.0, None, 0.0, 0, 0.0
+    with open(capture, encoding="ascii") as src, open(out, "w", encoding="ascii") as dst:
+        for line in src:
+            stamp, rest = line.split(")", 1)
+            t = float(stamp[1:])
+            cycle = int(t * 1000 + 1e-9)
+            if cycle != last_cycle:
+                last_cycle, start, pos = cycle, base + t + rng.uniform(0, 60e-6), 0
+            pos += 1
+            previous = max(start + pos * 4.5e-6 + rng.uniform(0, 2e-6), previous + 1e-6)
+            dst.write(f"({previous:.6f}){rest}")
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -115,6 +139,9 @@ def main() -> int:
     parser.add_argument("--work", type=Path, help="directory for the run and the outputs")
     parser.add_argument("--repeat", type=int, default=3,
                         help="runs of each command, the best reported (default 3)")
+    parser.add_argument("--wall-clock", action="store_true",
+                        help="analyse the capture restamped with wall-clock jitter "
+                             "(with_wall_clock_jitter) instead of its own stamps")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-analyze-"))
     capture = args.capture
@@ -126,6 +153,8 @@ def main() -> int:
                   file=sys.stderr)
             seconds = _hil("run", "case1", "--out", str(run_dir), "--no-figures")
             print(f"  took {seconds:.1f} s", file=sys.stderr)
+    if args.wall_clock:
+        capture = with_wall_clock_jitter(capture, work / "wall-clock.log")
     with open(capture, "rb") as fh:
         frames = sum(1 for _ in fh)
     print(f"machine: {_cpu()}, {os.cpu_count()} cores, Python {platform.python_version()}, "

@@ -29,8 +29,9 @@ def test_analyze_benchmark_runs(tmp_path):
                           "--out", str(tmp_path / "run"), "--no-figures"],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
-    res = subprocess.run([sys.executable, str(BENCH / "bench_analyze.py"), "--capture",
-                          str(tmp_path / "run" / "capture.log"), "--work", str(tmp_path)],
-                         capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    assert "frames/s" in res.stdout
+    for extra in ([], ["--wall-clock", "--repeat", "1"]):
+        res = subprocess.run([sys.executable, str(BENCH / "bench_analyze.py"), "--capture",
+                              str(tmp_path / "run" / "capture.log"), "--work", str(tmp_path),
+                              *extra], capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        assert "frames/s" in res.stdout
