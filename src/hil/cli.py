@@ -93,6 +93,10 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(130)
+    if getattr(args, "quiet", False):  # the nodes' warnings (a frame dropped as
+        import logging  # undecodable, once per ID) are notes too; errors still print
+
+        logging.disable(logging.WARNING)
     try:
         return int(args.func(args) or 0)
     except RailbrakeError as exc:

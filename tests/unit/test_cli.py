@@ -87,3 +87,20 @@ def test_a_command_line_builds_only_its_commands_parser() -> None:
     assert _command_of(["--debug", "analyze", "x.log"]) == "analyze"
     assert _command_of(["--version"]) is None
     assert build_parser(None).format_help() == build_parser("bogus").format_help()
+
+
+def test_quiet_silences_the_nodes_warnings_too(caplog):
+    """-q: no notes on stderr, and a node's logged warning (a frame dropped as
+    undecodable, which a fault campaign provokes on purpose) is a note; errors stay."""
+    import logging
+
+    from hil.cli import main
+
+    try:
+        assert main(["scenarios", "-q"]) == 0
+        with caplog.at_level(logging.DEBUG):
+            logging.getLogger("bus.network").warning("PLANT: dropping undecodable frame")
+            logging.getLogger("bus.network").error("an error still prints")
+        assert [r.getMessage() for r in caplog.records] == ["an error still prints"]
+    finally:
+        logging.disable(logging.NOTSET)
