@@ -98,9 +98,9 @@ def test_quiet_silences_the_nodes_warnings_too(caplog):
 
     try:
         assert main(["scenarios", "-q"]) == 0
-        with caplog.at_level(logging.DEBUG):
-            logging.getLogger("bus.network").warning("PLANT: dropping undecodable frame")
-            logging.getLogger("bus.network").error("an error still prints")
+        # (not caplog.at_level: it lifts logging.disable for its level)
+        logging.getLogger("bus.network").warning("PLANT: dropping undecodable frame")
+        logging.getLogger("bus.network").error("an error still prints")
         assert [r.getMessage() for r in caplog.records] == ["an error still prints"]
     finally:
         logging.disable(logging.NOTSET)
