@@ -12,9 +12,10 @@ run writes a fresh directory, and the tables are compared byte for byte.
 
 It also measures what this machine gives two processes at all (`--no-ceiling` skips it):
 the same points split in two halves, each run by a forked process on its own, with no
-pool, no results sent back and no table. Its ratio to one worker is the most any 2-worker
-sweep can reach here; on the project's VM two busy processes do not both run at full
-speed, so it is below 2.
+pool, no results sent back and no table. Its ratio to one worker estimates the most a
+2-worker sweep can reach here (an estimate: its halves are fixed, where the pool's
+batches even out, so the pool can come out a little above it); on the project's VM two
+busy processes do not both run at full speed, so it is below 2.
 """
 
 from __future__ import annotations
@@ -59,10 +60,15 @@ def ceiling(sweep) -> float:
     procs = [context.Process(target=_half, args=(sweep, points, i)) for i in (0, 1)]
     for p in procs:
         p.start()
-    for p in procs:
-        p.join(600)
-        if p.exitcode != 0:
-            raise SystemExit(f"a ceiling process failed (exit code {p.exitcode})")
+    try:
+        for p in procs:
+            p.join(600)
+            if p.exitcode != 0:
+                raise SystemExit(f"a ceiling process failed or hung (exit code {p.exitcode})")
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.kill()
     return time.perf_counter() - t0
 
 

@@ -93,10 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(130)
-    if getattr(args, "quiet", False):  # the nodes' warnings (a frame dropped as
-        import logging  # undecodable, once per ID) are notes too; errors still print
+    import logging
 
-        logging.disable(logging.WARNING)
+    quiet = getattr(args, "quiet", False)
+    if quiet:  # the nodes' warnings (a frame dropped as undecodable, once per ID) are
+        logging.disable(logging.WARNING)  # notes too; errors still print
     try:
         return int(args.func(args) or 0)
     except RailbrakeError as exc:
@@ -115,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hil: internal error: {type(exc).__name__}: {exc} (run again with --debug "
               "for the traceback, and please report it)", file=sys.stderr)
         return 1
+    finally:
+        if quiet:  # for a caller that runs main() in its own process
+            logging.disable(logging.NOTSET)
 
 
 if __name__ == "__main__":

@@ -237,7 +237,7 @@ def test_a_sweep_over_simcan_bit_rates_is_the_timed_harness_point_by_point(tmp_p
     text = """
 name = "bitrates"
 base = "case1"
-metrics = ["max_abs_dl_m", "late_commands", "bus_load"]
+metrics = ["max_abs_dl_m", "deadline_misses", "bus_load"]
 [harness]
 kind = "embedded"
 bus = "simcan,compute_time=2e-5"
@@ -261,9 +261,9 @@ values = [0, 500000]
         ("0.001", "0"), ("0.001", "500000"), ("0.01", "0"), ("0.01", "500000")]
     assert all(r["status"] == "ok" for r in rows)
     by = {(float(r["run.dt"]), int(r["bus.bitrate"])): r for r in rows}
-    assert by[0.001, 0]["late_commands"] == "0" and by[0.001, 0]["bus_load"] == ""
-    assert int(by[0.001, 500000]["late_commands"]) > 0  # 18 frames a ms do not fit 500k
-    assert by[0.01, 500000]["late_commands"] == "0"  # 10 ms does
+    assert by[0.001, 0]["deadline_misses"] == "0" and by[0.001, 0]["bus_load"] == ""
+    assert int(by[0.001, 500000]["deadline_misses"]) > 0  # 18 frames a ms do not fit 500k
+    assert by[0.01, 500000]["deadline_misses"] == "0"  # 10 ms does
     assert 0 < float(by[0.01, 500000]["bus_load"]) < 1
     for point in plan(sweep):  # the same numbers as the harness run directly
         dt, bitrate = (v for _, v in point.params)
@@ -276,7 +276,7 @@ values = [0, 500000]
                             decel=scenario.curve.decel)
         row = by[dt, bitrate]
         assert float(row["max_abs_dl_m"]) == max(m.max_abs_dl_m)
-        assert int(row["late_commands"]) == sum(run.plant.timing.deadline_misses.values())
+        assert int(row["deadline_misses"]) == sum(run.plant.timing.deadline_misses.values())
 
 
 def test_a_bus_that_cannot_keep_the_cycle_makes_the_law_run_away_on_the_cause(tmp_path):
@@ -296,9 +296,11 @@ def test_a_bus_that_cannot_keep_the_cycle_makes_the_law_run_away_on_the_cause(tm
     slow, fast = _read_csv(tmp_path / "bc" / "results.csv")
     assert slow["status"] == "unstable", slow
     assert "runaway at t = " in slow["reason"]
+    assert int(slow["deadline_misses"]) > 0  # why: the bus metrics of the run that stopped
+    assert 0.5 < float(slow["bus_load"]) <= 1  # (start-up included)
     assert f"exceeds {SPEED_MAX:.4g} m/s (the most a sensor frame's Velocity carries)" in \
         slow["reason"]
-    assert fast["status"] == "ok" and fast["late_commands"] == "0"
+    assert fast["status"] == "ok" and fast["deadline_misses"] == "0"
 
 
 def resources_text(name: str) -> str:

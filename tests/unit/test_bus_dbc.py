@@ -330,8 +330,9 @@ def test_the_runaway_detector_knows_the_velocity_range_of_the_frames():
     """bus.layout.SPEED_MAX is the DBC's Velocity maximum, and the runaway speed never
     exceeds it: a bus run would otherwise stop on the frame, not on the runaway."""
     from bus.dbcgen import build_database
+    from hil.harness.reference import run_reference
     from hil.harness.runaway import runaway_speed
-    from hil.scenario import load_scenario
+    from hil.scenario import load_scenario, load_text
 
     db = build_database(6)
     for name in ("PLANT_Sensor_1", "ECU_State_3"):
@@ -339,3 +340,10 @@ def test_the_runaway_detector_knows_the_velocity_range_of_the_frames():
         assert velocity.maximum == layout.SPEED_MAX and velocity.minimum < -layout.SPEED_MAX
     case1 = load_scenario("case1")  # 90 km/h: 2 x 25 + 10 m/s = 60 > 52.4
     assert runaway_speed(case1) == layout.SPEED_MAX
+    # a train beyond what a frame carries runs on the reference, with the physical bound
+    fast = load_text(case1.text.replace("v0_kmh = 90.0", "v0_kmh = 200.0")
+                     .replace("v0_kmh = [88, 93, 87, 89, 92, 95.5]",
+                              "v0_kmh = [198, 203, 197, 199, 202, 205.5]"), source="fast")
+    assert max(fast.v0) > layout.SPEED_MAX
+    assert runaway_speed(fast) == 2 * max(max(fast.v0), fast.curve.v0) + 10
+    run_reference(fast.with_end(0.05))  # runs: no runaway at the first step

@@ -89,18 +89,21 @@ def test_a_command_line_builds_only_its_commands_parser() -> None:
     assert build_parser(None).format_help() == build_parser("bogus").format_help()
 
 
-def test_quiet_silences_the_nodes_warnings_too(caplog):
+def test_quiet_silences_the_nodes_warnings_too(caplog, monkeypatch):
     """-q: no notes on stderr, and a node's logged warning (a frame dropped as
     undecodable, which a fault campaign provokes on purpose) is a note; errors stay."""
     import logging
 
+    import hil.commands.scenarios as command
     from hil.cli import main
 
-    try:
-        assert main(["scenarios", "-q"]) == 0
-        # (not caplog.at_level: it lifts logging.disable for its level)
+    def logs(args) -> int:  # what a node does during the command
         logging.getLogger("bus.network").warning("PLANT: dropping undecodable frame")
         logging.getLogger("bus.network").error("an error still prints")
-        assert [r.getMessage() for r in caplog.records] == ["an error still prints"]
-    finally:
-        logging.disable(logging.NOTSET)
+        return 0
+
+    monkeypatch.setattr(command, "run", logs)
+    # (not caplog.at_level: it lifts logging.disable for its level)
+    assert main(["scenarios", "-q"]) == 0
+    assert [r.getMessage() for r in caplog.records] == ["an error still prints"]
+    assert logging.root.manager.disable == logging.NOTSET  # given back after the command

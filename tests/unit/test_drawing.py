@@ -218,17 +218,23 @@ def _force_panels(plt, real_minor_ticks: bool):
     return fig, np.asarray(fig.canvas.buffer_rgba()).copy()
 
 
-def test_force_axis_minor_marks_draw_what_minor_ticks_would(tmp_path: Path) -> None:
-    """The brake-force axis draws its minor ticks as one line of tick markers (a Tick per
+@pytest.mark.parametrize("style", [{}, {"ytick.direction": "in", "ytick.right": True,
+                                      "ytick.minor.size": 4, "ytick.color": "red"}])
+def test_force_axis_minor_marks_draw_what_minor_ticks_would(tmp_path: Path, style) -> None:
+    """The brake-force axis draws its minor ticks as lines of tick markers (a Tick per
     location cost most of the figures' time): the picture is the same, pixel for pixel,
-    and no minor Tick is built."""
+    in the default style and with ticks inside on both sides, and no minor Tick is
+    built."""
+    import matplotlib as mpl
+
     plt = pyplot()
-    fig, marks = _force_panels(plt, real_minor_ticks=False)
-    built = len(fig.axes[0].yaxis.minorTicks)
-    plt.close(fig)
-    fig, ticks = _force_panels(plt, real_minor_ticks=True)
-    drawn = len(fig.axes[0].yaxis.minorTicks)
-    plt.close(fig)
+    with mpl.rc_context(style):
+        fig, marks = _force_panels(plt, real_minor_ticks=False)
+        built = len(fig.axes[0].yaxis.minorTicks)
+        plt.close(fig)
+        fig, ticks = _force_panels(plt, real_minor_ticks=True)
+        drawn = len(fig.axes[0].yaxis.minorTicks)
+        plt.close(fig)
     assert marks.shape == ticks.shape
     assert np.array_equal(marks, ticks)
     assert built <= 1 < drawn

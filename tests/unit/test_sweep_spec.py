@@ -121,16 +121,28 @@ def _bad(replace_from, replace_to):
      "harness.bus", "unknown simcan option 'bitrat'"),
     (_bad("[set]", '[harness]\nkind = "embedded"\nbus = "simcan:c0"\n\n[set]'),
      "harness.bus", "drop the channel"),
-    (_bad('key = "run.dt"', 'key = "bus.bitrate"'), "axis[1].values",
+    (_bad('key = "run.dt"', 'key = "bus.bitrate"'), "axis[1].linear",
      'needs [harness] kind = "embedded" and bus = "simcan"'),
     (_bad('"run.end" = 0.05', '"run.end" = 0.05\n"bus.bitrate" = -5')
      .replace("[set]", '[harness]\nkind = "embedded"\nbus = "simcan"\n\n[set]'),
      "set.bus.bitrate", "a whole number >= 0"),
-    (_bad('metrics = ["max_abs_dl_m",', 'metrics = ["late_commands",'), "metrics[0]",
+    (_bad('metrics = ["max_abs_dl_m",', 'metrics = ["deadline_misses",'), "metrics[0]",
      'a metric of the bus: it needs [harness] kind = "embedded"'),
     (_bad('metrics = ["max_abs_dl_m",', 'metrics = ["bus_load",')
      .replace("[set]", '[harness]\nkind = "embedded"\n\n[set]'), "metrics[0]",
-     'needs [harness] bus = "simcan"'),
+     'and bus = "simcan"'),
+    # each bit rate is checked with the bus' other options, under the axis' own key
+    (_bad('key = "run.dt"', 'key = "bus.bitrate"')
+     .replace("linear = { start = 0.0005, stop = 0.001, num = 3 }", "values = [0, 500000]")
+     .replace("[set]", '[harness]\nkind = "embedded"\nbus = "simcan,frames=fd,'
+              'bitrate=500000,data_bitrate=2000000"\n\n[set]'), "axis[1].values",
+     "bus.bitrate = 0 with bus = 'simcan,frames=fd,bitrate=500000,data_bitrate=2000000': "
+     "frames=fd needs"),
+    (_bad('key = "run.dt"', 'key = "bus.bitrate"')
+     .replace("linear = { start = 0.0005, stop = 0.001, num = 3 }",
+              "linear = { start = 0, stop = 400000, num = 4 }")
+     .replace("[set]", '[harness]\nkind = "embedded"\nbus = "simcan"\n\n[set]'),
+     "axis[1].linear", "got 133333.33"),
 ])
 def test_bad_sweep_files_name_file_key_and_reason(tmp_path, text, key, reason):
     path = tmp_path / "bad-sweep.toml"
@@ -211,3 +223,20 @@ def test_batches_cover_every_point_once_and_shrink_towards_the_end():
                    largest=32)
     assert sorted(p.index for b in dask for p in b) == list(range(400))
     assert max(len(b) for b in dask) == 32 and all(len(b) >= 8 for b in dask[:-1])
+    # a small sweep still reaches every worker: 20 points on 4 workers, 5 on 2
+    assert len(batches([Point(i, ()) for i in range(20)], 4, per_worker=2, smallest=8,
+                       largest=32)) >= 4
+    assert len(batches([Point(i, ()) for i in range(5)], 2, per_worker=2, smallest=8,
+                       largest=32)) >= 2
+
+
+def test_bit_rates_are_whole_numbers_in_the_plan():
+    """1e6 and 1000000 are one bit rate: the plan, the ids and the table carry ints."""
+    text = (GOOD.replace('key = "run.dt"', 'key = "bus.bitrate"')
+            .replace("linear = { start = 0.0005, stop = 0.001, num = 3 }",
+                     "values = [0, 5e5, 1000000.0]")
+            .replace("[set]", '[harness]\nkind = "embedded"\nbus = "simcan"\n\n[set]'))
+    sweep = load_sweep_text(text, "rates.toml")
+    values = sweep.axes[1].values
+    assert values == (0, 500000, 1000000) and all(type(v) is int for v in values)
+    assert sweep.harness.timed_options(500000).bitrate == 500000

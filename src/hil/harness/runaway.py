@@ -42,9 +42,14 @@ RUNAWAY_DEFORMATION = 1.0  # m, |Δl| of any coupler
 
 
 def runaway_speed(scenario: Scenario) -> float:
-    """The speed (m/s) beyond which a run of `scenario` counts as running away."""
+    """The speed (m/s) beyond which a run of `scenario` counts as running away.
+
+    A train that starts at or beyond what a frame carries (189 km/h) can only run on the
+    bus-free reference (a bus run fails on its first sensor frame, naming it): there the
+    frame's range is no limit."""
     top = max([abs(v) for v in scenario.v0] + [abs(scenario.curve.v0)])
-    return min(RUNAWAY_SPEED_FACTOR * top + RUNAWAY_SPEED_MARGIN, SPEED_MAX)
+    physical = RUNAWAY_SPEED_FACTOR * top + RUNAWAY_SPEED_MARGIN
+    return physical if top >= SPEED_MAX else min(physical, SPEED_MAX)
 
 
 def _speed_bound(v_limit: float) -> str:

@@ -107,9 +107,11 @@ class TimedBusOptions:
         if "tx_buffers" in values:
             values["tx_buffers"] = tx_buffers_option(values["tx_buffers"])
         made = cls(**values)
-        if not isinstance(made.bitrate, int) or made.bitrate < 0:
+        if (isinstance(made.bitrate, bool) or not isinstance(made.bitrate, int)
+                or made.bitrate < 0):
             raise ValueError(f"bitrate must be a whole number of bit/s >= 0, got {made.bitrate!r}")
-        if made.data_bitrate is not None and (not isinstance(made.data_bitrate, int)
+        if made.data_bitrate is not None and (isinstance(made.data_bitrate, bool)
+                                              or not isinstance(made.data_bitrate, int)
                                               or made.data_bitrate <= 0):
             raise ValueError("data_bitrate must be a whole number of bit/s > 0, got "
                              f"{made.data_bitrate!r}")

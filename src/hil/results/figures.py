@@ -169,7 +169,8 @@ def force_axis(ax, values_kn: np.ndarray) -> None:
     ax.yaxis.set_major_locator(FixedLocator(sorted(ticks)))
     ax.yaxis.set_major_formatter(FuncFormatter(_force_label))
     ax.yaxis.set_minor_locator(NullLocator())
-    ax.add_artist(_minor_marks()(ax, FORCE_MINOR_KN))
+    for side in ("left", "right"):  # each shown where rcParams put minor ticks
+        ax.add_artist(_minor_marks()(ax, FORCE_MINOR_KN, side))
 
 
 #: The brake-force axis' minor tick locations (kN): 2..9 per decade, 10..40 in the
@@ -188,16 +189,22 @@ def _minor_marks() -> type:
     most of the cost of all figures of a run (docs/performance.md, "Capture analysis").
     A tick's mark is a TICKLEFT marker at x = 0 in the axis' tick transform; this line
     is that marker, with the minor tick's size, width and colour, at every location
-    inside the view, so the picture is the same (a test compares the pixels)."""
+    inside the view, so the picture is the same (a test compares the pixels, for the
+    default style and for ticks inside on both sides). It follows the rcParams in force
+    when it is made (ytick.direction, .color, .minor.size, .minor.width, .left/.right and
+    .minor.left/.minor.right), not a later `tick_params`; it is added with `add_artist`
+    (no autoscaling) and kept out of the layout."""
     import matplotlib as mpl
     from matplotlib.lines import Line2D
     from matplotlib.markers import TICKLEFT, TICKRIGHT
 
     class MinorMarks(Line2D):
-        def __init__(self, ax, locations: Sequence[float]) -> None:
+        def __init__(self, ax, locations: Sequence[float], side: str = "left") -> None:
             rc = mpl.rcParams
             direction = rc["ytick.direction"]
-            marker: int | str = {"out": TICKLEFT, "in": TICKRIGHT}.get(direction, "_")
+            outward, inward = (TICKLEFT, TICKRIGHT) if side == "left" else (TICKRIGHT,
+                                                                              TICKLEFT)
+            marker: int | str = {"out": outward, "in": inward}.get(direction, "_")
             colour = rc["ytick.color"]
             super().__init__([], [], linestyle="none", marker=marker,  # type: ignore[arg-type]
                              color=colour,
@@ -206,16 +213,22 @@ def _minor_marks() -> type:
                              # drawn right after the axis (its major ticks and grid), as
                              # the axis drew its minor ticks, and before the data
                              zorder=ax.yaxis.get_zorder() + 0.01,
-                             transform=ax.get_yaxis_transform(which="tick1"),
+                             transform=ax.get_yaxis_transform(
+                                 which="tick1" if side == "left" else "tick2"),
                              clip_on=False)
             self.set_in_layout(False)  # inside the major tick labels' room, as ticks are
             self._axis, self._locations = ax.yaxis, np.asarray(locations, dtype=float)
-            self.set_visible(bool(rc["ytick.left"] and rc["ytick.minor.left"]))
+            self._x = 0.0 if side == "left" else 1.0
+            shown = ((rc["ytick.left"] and rc["ytick.minor.left"]) if side == "left"
+                     else (rc["ytick.right"] and rc["ytick.minor.right"]))
+            self.set_visible(bool(shown))
 
         def draw(self, renderer) -> None:
+            if not self.get_visible():
+                return
             lo, hi = sorted(self._axis.get_view_interval())
             ys = self._locations[(self._locations >= lo) & (self._locations <= hi)]
-            self.set_data(np.zeros(len(ys)), ys)
+            self.set_data(np.full(len(ys), self._x), ys)
             super().draw(renderer)
 
     return MinorMarks

@@ -43,11 +43,13 @@ def batches(points: list[Point], workers: int, *, per_worker: int = BATCHES_PER_
     stride = max(1, math.ceil(len(points) / largest))
     order = [p for j in range(stride) for p in points[j::stride]]
     out: list[list[Point]] = []
+    # no floor so high that a worker gets nothing (20 costly points on 4 workers)
+    floor = min(smallest, math.ceil(len(order) / max(workers, 1)))
     start = 0
     while start < len(order):
         left = len(order) - start
         size = math.ceil(left / (max(workers, 1) * per_worker))
-        size = max(smallest, min(largest, size))
+        size = max(floor, min(largest, size))
         out.append(order[start:start + size])
         start += size
     return out

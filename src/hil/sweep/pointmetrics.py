@@ -85,24 +85,34 @@ SCENARIO_METRICS = ("stability_ratio", "alpha1")
 @dataclass(frozen=True)
 class BusMetricDef:
     """A metric of the bus run itself (`hil.harness.lifecycle.BusRun`), not of its trace:
-    the embedded harness only; `timed`: simcan's (a bus in virtual time) only."""
+    simcan's only (a bus in virtual time: on the lockstep virtual bus a command misses
+    its cycle only after a wall-clock timeout, which would make the table depend on the
+    machine). Kept for unstable and failed points too: they are where it explains why."""
 
     unit: str
     label: str
     get: Callable[[Any], Any]
-    timed: bool = False
 
 
-def _late_commands(run: Any) -> int:
+def _deadline_misses(run: Any) -> int:
     return sum(run.plant.timing.deadline_misses.values())
 
 
+def _bounded(run: Any) -> int:
+    return sum(run.plant.implausible.values())
+
+
 BUS_METRICS: dict[str, BusMetricDef] = {
-    # commands that missed their cycle's actuation instant (the plant held the last one)
-    "late_commands": BusMetricDef("", "late commands, all ECUs", _late_commands),
-    "bus_load": BusMetricDef("", "bus load (busy time / time), simcan",
-                             lambda run: run.timed.bus_load if run.timed else None,
-                             timed=True),
+    # cycles in which a carriage's command was not in by the actuation instant (late,
+    # lost or refused): the plant held the previous one (bus_stats.json
+    # timing.deadline_misses, summed over the ECUs)
+    "deadline_misses": BusMetricDef("", "deadline misses, all ECUs", _deadline_misses),
+    # commands beyond the actuators' limits, which the plant bounded (bus_stats.json
+    # faults.implausible_commands, summed): an unstable law runs saturated on them
+    "bounded_commands": BusMetricDef("", "commands bounded by the plant, all ECUs",
+                                     _bounded),
+    "bus_load": BusMetricDef("", "bus load (busy time / time)",
+                             lambda run: run.timed.bus_load if run.timed else None),
 }
 
 
@@ -125,8 +135,7 @@ def extract(names: tuple[str, ...], metrics: Metrics | None, scenario: Scenario 
     out: dict[str, Value] = {}
     for name in names:
         if name in BUS_METRICS:
-            ok = run is not None and metrics is not None
-            out[name] = clean(BUS_METRICS[name].get(run)) if ok else None
+            out[name] = clean(BUS_METRICS[name].get(run)) if run is not None else None
             continue
         if scenario is None or (metrics is None and name not in SCENARIO_METRICS):
             out[name] = None

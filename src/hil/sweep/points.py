@@ -166,11 +166,24 @@ def run_point(sweep: Sweep, point: Point) -> dict:
                                   decel=scenario.curve.decel)
     except RunawayError as exc:
         status, reason = UNSTABLE, str(exc)
+        run = _bus_run_of(exc)
     except Exception as exc:  # a point's failure is recorded, never fatal to the sweep
         status, reason = FAILED, f"{type(exc).__name__}: {describe(exc)}"
+        run = _bus_run_of(exc)
     return {"id": point.id, "index": point.index, "sample": point.sample,
             "params": [[k, v] for k, v in point.params], "status": status, "reason": reason,
             "metrics": extract(sweep.metrics, metrics, scenario, run)}
+
+
+def _bus_run_of(exc: BaseException):
+    """The BusRun a failed bus run left (RunFailed.run, or its cause's), else None: its
+    bus metrics say why an unstable point ran away."""
+    from hil.harness.errors import RunFailed
+
+    for e in (exc, exc.__cause__):
+        if isinstance(e, RunFailed):
+            return e.run
+    return None
 
 
 def run_batch(sweep: Sweep, batch: list[Point]) -> list[dict]:

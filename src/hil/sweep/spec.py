@@ -18,7 +18,7 @@ import math
 import re
 import tomllib
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -81,13 +81,14 @@ class Harness:
         return self.kind == "embedded" and parse_bus_spec(self.bus).interface == "simcan"
 
     def timed_options(self, bitrate: int | None = None):  # -> TimedBusOptions
-        """simcan's options from `bus`, with `bitrate` (a point's bus.bitrate) if given."""
-        from dataclasses import replace
-
+        """simcan's options from `bus`, with `bitrate` (a point's bus.bitrate) if given,
+        checked together (ValueError: CAN FD frames without a bit rate, say)."""
         from hil.harness.timed import TimedBusOptions
 
-        options = TimedBusOptions.from_spec(parse_bus_spec(self.bus).options)
-        return options if bitrate is None else replace(options, bitrate=bitrate)
+        options = dict(parse_bus_spec(self.bus).options)
+        if bitrate is not None:
+            options["bitrate"] = bitrate
+        return TimedBusOptions.from_spec(options)
 
 
 @dataclass(frozen=True)
@@ -349,12 +350,10 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
 
     harness = _harness(_Table(source, top.get("harness", dict, {}), "harness."))
     for i, m in enumerate(metrics):
-        bus_metric = BUS_METRICS.get(m)
-        if bus_metric is not None and (harness.kind != "embedded"
-                                       or (bus_metric.timed and not harness.timed)):
-            needs = "bus = \"simcan\"" if bus_metric.timed else "kind = \"embedded\""
+        if m in BUS_METRICS and not harness.timed:
             raise top.fail(f"metrics[{i}]", f"{m!r} is a metric of the bus: it needs "
-                                            f"[harness] {needs}")
+                                            "[harness] kind = \"embedded\" and bus = "
+                                            "\"simcan\"")
 
     fixed = _Table(source, _flatten(top.get("set", dict, {})), "set.")
     carriages = bitrate = None
@@ -413,8 +412,9 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
             if a.random:
                 raise axis_table.fail("random", f"{a.key} takes whole bit rates: use values "
                                                 "or linear with a step")
-            for v in a.values:
-                _bitrate(axis_table, "values", v, harness)
+            where = {"list": "values"}.get(a.scale, a.scale)
+            axes[i] = replace(a, values=tuple(_bitrate(axis_table, where, v, harness)
+                                              for v in a.values))
         seen.add(a.key)
     if any(a.random for a in axes) and samples < 1:
         raise SweepError(source, "monte_carlo.samples",
@@ -492,10 +492,14 @@ def _bitrate(t: _Table, key: str, value: Any, harness: Harness) -> int:
         raise t.fail(key, f"{BITRATE_KEY} is simcan's: it needs [harness] kind = "
                           "\"embedded\" and bus = \"simcan\"")
     if isinstance(value, float) and value.is_integer():
-        value = int(value)
+        value = int(value)  # 1e6 and 1000000 are one point
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise t.fail(key, f"expected a bit rate in bit/s, a whole number >= 0 (0: ideal), "
                           f"got {value!r}")
+    try:
+        harness.timed_options(value)
+    except ValueError as exc:
+        raise t.fail(key, f"{BITRATE_KEY} = {value} with bus = {harness.bus!r}: {exc}") from exc
     return value
 
 
