@@ -237,7 +237,7 @@ def test_a_sweep_over_simcan_bit_rates_is_the_timed_harness_point_by_point(tmp_p
     text = """
 name = "bitrates"
 base = "case1"
-metrics = ["max_abs_dl_m", "deadline_misses", "bus_load"]
+metrics = ["max_abs_dl_m", "deadline_misses", "deadline_miss_fraction", "bus_load"]
 [harness]
 kind = "embedded"
 bus = "simcan,compute_time=2e-5"
@@ -276,7 +276,9 @@ values = [0, 500000]
                             decel=scenario.curve.decel)
         row = by[dt, bitrate]
         assert float(row["max_abs_dl_m"]) == max(m.max_abs_dl_m)
-        assert int(row["deadline_misses"]) == sum(run.plant.timing.deadline_misses.values())
+        misses = sum(run.plant.timing.deadline_misses.values())
+        assert int(row["deadline_misses"]) == misses
+        assert float(row["deadline_miss_fraction"]) == misses / (run.cycles * scenario.n)
 
 
 def test_a_bus_that_cannot_keep_the_cycle_makes_the_law_run_away_on_the_cause(tmp_path):
@@ -296,11 +298,11 @@ def test_a_bus_that_cannot_keep_the_cycle_makes_the_law_run_away_on_the_cause(tm
     slow, fast = _read_csv(tmp_path / "bc" / "results.csv")
     assert slow["status"] == "unstable", slow
     assert "runaway at t = " in slow["reason"]
-    assert int(slow["deadline_misses"]) > 0  # why: the bus metrics of the run that stopped
+    assert float(slow["deadline_miss_fraction"]) > 0  # why: the bus metrics of the run
     assert 0.5 < float(slow["bus_load"]) <= 1  # (start-up included)
     assert f"exceeds {SPEED_MAX:.4g} m/s (the most a sensor frame's Velocity carries)" in \
         slow["reason"]
-    assert fast["status"] == "ok" and fast["deadline_misses"] == "0"
+    assert fast["status"] == "ok" and fast["deadline_miss_fraction"] == "0.0"
 
 
 def resources_text(name: str) -> str:

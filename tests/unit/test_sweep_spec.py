@@ -240,3 +240,21 @@ def test_bit_rates_are_whole_numbers_in_the_plan():
     values = sweep.axes[1].values
     assert values == (0, 500000, 1000000) and all(type(v) is int for v in values)
     assert sweep.harness.timed_options(500000).bitrate == 500000
+
+
+def test_a_heat_map_draws_an_uneven_list_as_equal_labelled_cells():
+    """dt = 1, 2, 5, 10 ms: equal cells labelled in the axis' unit on a heat map (not
+    cells as wide as the gaps); numeric positions on a line plot and for even lists."""
+    from hil.sweep.figures import _positions
+    from hil.sweep.spec import Axis
+
+    uneven = Axis("run.dt", (0.001, 0.002, 0.005, 0.01), "list")
+    xs, labels = _positions(uneven, cells=True)
+    assert xs.tolist() == [0, 1, 2, 3] and labels == ["1", "2", "5", "10"]
+    assert _positions(uneven)[1] is None  # a line plot keeps the spacing
+    rates = Axis("bus.bitrate", (0, 125000, 250000, 500000), "list")
+    assert _positions(rates, cells=True)[1] == ["0", "125", "250", "500"]
+    even = Axis("controller.alpha1", (20, 60, 100), "list")
+    assert _positions(even, cells=True)[1] is None
+    ranged = Axis("run.dt", (0.001, 0.002, 0.005), "linear")
+    assert _positions(ranged, cells=True)[1] is None

@@ -64,11 +64,22 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def _positions(axis: Axis) -> tuple[np.ndarray, list[str] | None]:
-    """Numeric positions of an axis's values (indices for strings and booleans)."""
-    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in axis.values):
-        return np.array(axis.values, dtype=float), None
-    return np.arange(len(axis.values), dtype=float), [str(v) for v in axis.values]
+def _positions(axis: Axis, *, cells: bool = False) -> tuple[np.ndarray, list[str] | None]:
+    """Numeric positions of an axis's values (indices for strings and booleans).
+
+    `cells` (a heat map): a list of numbers that are not evenly spaced (dt = 1, 2, 5,
+    10 ms; bit rates 0, 125 k, ..., 1 M) is drawn as equal cells labelled with the
+    values, not as cells as wide as the gaps between them."""
+    values = axis.values
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        numbers = np.array(values, dtype=float)
+        steps = np.diff(numbers)
+        uneven = len(steps) > 1 and not np.allclose(steps, steps[0], rtol=1e-6, atol=0.0)
+        if not (cells and axis.scale == "list" and uneven):
+            return numbers, None
+        scale = axis_label(axis.key)[1]
+        return np.arange(len(values), dtype=float), [f"{v * scale:g}" for v in values]
+    return np.arange(len(values), dtype=float), [str(v) for v in values]
 
 
 def _edges(centres: np.ndarray, log: bool) -> np.ndarray:
@@ -111,9 +122,13 @@ def _bound_ratio(sweep: Sweep, keys: list[str], meshes: list[np.ndarray]
 
 def heat_map(out: Path, sweep: Sweep, table: list[dict], metric: str) -> str:
     ax_x, ax_y = sweep.grid_axes[0], sweep.grid_axes[1]
-    (xs, xticks), (ys, yticks) = _positions(ax_x), _positions(ax_y)
+    (xs, xticks), (ys, yticks) = _positions(ax_x, cells=True), _positions(ax_y, cells=True)
     xlabel, xscale = axis_label(ax_x.key)
     ylabel, yscale = axis_label(ax_y.key)
+    if xticks is not None:  # cells at indices, labelled: the unit's scale is in the labels
+        xscale = 1.0
+    if yticks is not None:
+        yscale = 1.0
     xlog, ylog = ax_x.scale == "log", ax_y.scale == "log"
     index = {(row[ax_x.key], row[ax_y.key]): row for row in table}
     z = np.full((len(ys), len(xs)), np.nan)

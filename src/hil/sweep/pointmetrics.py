@@ -98,6 +98,11 @@ def _deadline_misses(run: Any) -> int:
     return sum(run.plant.timing.deadline_misses.values())
 
 
+def _miss_fraction(run: Any) -> float | None:
+    commands = run.cycles * run.plant.n
+    return _deadline_misses(run) / commands if commands else None
+
+
 def _bounded(run: Any) -> int:
     return sum(run.plant.implausible.values())
 
@@ -107,6 +112,9 @@ BUS_METRICS: dict[str, BusMetricDef] = {
     # lost or refused): the plant held the previous one (bus_stats.json
     # timing.deadline_misses, summed over the ECUs)
     "deadline_misses": BusMetricDef("", "deadline misses, all ECUs", _deadline_misses),
+    # the same per command the run had (cycles x carriages): comparable across cycles
+    "deadline_miss_fraction": BusMetricDef("", "deadline misses per command",
+                                           _miss_fraction),
     # commands beyond the actuators' limits, which the plant bounded (bus_stats.json
     # faults.implausible_commands, summed): an unstable law runs saturated on them
     "bounded_commands": BusMetricDef("", "commands bounded by the plant, all ECUs",
