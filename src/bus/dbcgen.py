@@ -19,7 +19,6 @@ import functools
 import sys
 from collections import OrderedDict
 from collections.abc import Sequence
-from decimal import Decimal
 from enum import IntEnum
 from pathlib import Path
 
@@ -58,8 +57,6 @@ SEND_TYPES = ["Cyclic", "Spontaneous", "CyclicIfActive", "CyclicAndSpontaneous",
 CONTROL_CYCLE_MS = round(ANNOUNCE_PERIOD_S * 1000)
 STATUS_CYCLE_MS = CONTROL_CYCLE_MS
 FLOAT_LIMIT = 1e9
-SCALE_SPEED = layout.SCALE_SPEED
-SCALE_POSITION = layout.SCALE_POSITION
 
 _DEF_CYCLE = DbcAttributeDefinition(
     "GenMsgCycleTime", default_value=0, kind="BO_", type_name="INT", minimum=0, maximum=65535
@@ -126,11 +123,6 @@ def _standard_attributes(messages: list[Message], n: int, cycle_ms: int) -> None
                 signal.raw_initial = 0 if what is None else known[what]
 
 
-def _exact(raw: int, scale: float) -> float:
-    """raw*scale rounded to the decimal the DBC shows, so min/max print as 52.4287, not ...04."""
-    return float(Decimal(raw) * Decimal(repr(scale)))
-
-
 def _choices(enum: type[IntEnum]) -> Choices:
     return OrderedDict((int(member), member.name) for member in enum)
 
@@ -162,7 +154,8 @@ def _scaled(
     return Signal(
         name, start, length, "little_endian", is_signed=True,
         conversion=BaseConversion.factory(scale=scale, offset=0),
-        minimum=_exact(-half, scale), maximum=_exact(half - 1, scale), unit=unit,
+        minimum=layout.exact_value(-half, scale),
+        maximum=layout.exact_value(half - 1, scale), unit=unit,
         comment=comment, receivers=receivers,
     )
 
@@ -198,9 +191,10 @@ def _kinematics(receivers: list[str], source: str) -> list[Signal]:
         _uint("Cycle", 12, 7, receivers, "Cycle number modulo 128 the values belong to."),
         _uint("AdhesionLimited", 19, 1, receivers,
               "1: the brake force of the last period fell short of the demand (WSP acting)."),
-        _scaled("Velocity", 20, layout.SPEED_BITS, SCALE_SPEED, "m/s", receivers,
+        _scaled("Velocity", 20, layout.SPEED_BITS, layout.SCALE_SPEED, "m/s", receivers,
                 f"Velocity of {source}, positive forward."),
-        _scaled("Position", 40, layout.POSITION_BITS, SCALE_POSITION, "m", receivers,
+        _scaled("Position", 40, layout.POSITION_BITS, layout.SCALE_POSITION, "m",
+                receivers,
                 f"Position of {source} from the run's origin, positive forward."),
     ]
 

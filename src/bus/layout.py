@@ -124,6 +124,11 @@ DIAG_SIGNALS: dict[DiagIndex, str] = {
 }
 
 
+def exact_value(raw: int, scale: float) -> float:
+    """raw*scale rounded to the decimal the DBC shows, so min/max print as 52.4287, not ...04."""
+    return float(Decimal(raw) * Decimal(repr(scale)))
+
+
 #: Velocity and Position in sensor and state frames: signed fixed point of these widths
 #: and scales (bus.dbcgen writes them into the DBC).
 SPEED_BITS, SCALE_SPEED = 20, 1e-4
@@ -131,7 +136,7 @@ POSITION_BITS, SCALE_POSITION = 24, 1e-4
 #: The largest |Velocity| a frame carries, m/s (52.4287 m/s, 188.7 km/h): a plant state
 #: beyond it cannot be sent, so the runaway detector stops a run there
 #: (hil.harness.runaway).
-SPEED_MAX = float(Decimal((1 << (SPEED_BITS - 1)) - 1) * Decimal(repr(SCALE_SPEED)))
+SPEED_MAX = exact_value((1 << (SPEED_BITS - 1)) - 1, SCALE_SPEED)
 
 #: Width of the Cycle field: sensor/state frames carry cycle mod 128, command/diag mod 256.
 SENSOR_CYCLE_BITS = 7

@@ -469,10 +469,8 @@ def _harness(t: _Table) -> Harness:
         if spec.channel is not None:
             raise t.fail("bus", f"{bus!r}: every point runs on a simcan bus of its own; "
                                 "drop the channel")
-        from hil.harness.timed import TimedBusOptions
-
         try:
-            TimedBusOptions.from_spec(spec.options)
+            Harness(kind, quantised, bus, diagnostics).timed_options()
         except ValueError as exc:
             raise t.fail("bus", f"{bus!r}: {exc}") from exc
     elif spec.interface != "virtual" or spec.options:
