@@ -170,9 +170,14 @@ def test_numbers_in_exponent_notation_are_numbers_and_bad_ones_are_named() -> No
         parse_bus_spec("simcan,bitrate=1e6,compute_time=2e-5,data_bitrate=2e6").options)
     assert (opts.bitrate, opts.compute_time, opts.data_bitrate) == (1_000_000, 2e-5, 2_000_000)
     assert isinstance(opts.bitrate, int) and isinstance(opts.data_bitrate, int)
+    # python-can casts these to floats itself: the same bit rates, as whole numbers
+    opts = TimedBusOptions.from_spec(
+        parse_bus_spec("simcan,bitrate=1.5e5,data_bitrate=2.5e5").options)
+    assert (opts.bitrate, opts.data_bitrate) == (150_000, 250_000)
+    assert isinstance(opts.bitrate, int) and isinstance(opts.data_bitrate, int)
     for spec, name in (("simcan,compute_time=abc", "compute_time"),
                        ("simcan,bitrate=5e5x", "bitrate"),
-                       ("simcan,bitrate=1.5e5", "bitrate"),
+                       ("simcan,bitrate=150000.5", "bitrate"),
                        ("simcan,data_bitrate=0", "data_bitrate")):
         with pytest.raises(ValueError, match=name):
             TimedBusOptions.from_spec(parse_bus_spec(spec).options)

@@ -99,11 +99,12 @@ class TimedBusOptions:
             value = values.get(name)  # leaves "2e-5" and "1e6" strings
             if isinstance(value, str):
                 try:
-                    number = float(value)
+                    value = float(value)
                 except ValueError:
                     raise ValueError(f"{name} must be a number, got {value!r}") from None
-                values[name] = (int(number) if name != "compute_time" and number.is_integer()
-                                else number)
+            if isinstance(value, float):  # python-can casts "1.5e5" to 150000.0 itself
+                values[name] = (int(value) if name != "compute_time" and value.is_integer()
+                                else value)
         if "tx_buffers" in values:
             values["tx_buffers"] = tx_buffers_option(values["tx_buffers"])
         made = cls(**values)
