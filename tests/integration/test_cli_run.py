@@ -94,9 +94,12 @@ def test_run_metrics_match_the_reference_within_quantisation(case2_runs):
 def test_ctrl_c_keeps_the_capture_and_the_trace_so_far(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # Ctrl-C as a terminal sends it: a test run started in the background of a script
+    # ignores SIGINT, and the child would inherit that (then the run just finishes)
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "case1", "--out",
                              str(out), "--no-figures"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     capture = out / "capture.log"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and (not capture.exists()
