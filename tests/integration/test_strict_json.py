@@ -20,7 +20,7 @@ from hil.results.jsonio import field_key
 
 #: nulls whose meaning docs/metrics.md defines ("never settled", "never converged")
 NEVER = {"windows.settle_time", "windows.rms_error_kmh", "windows.max_error_kmh",
-         "windows.observer_convergence"}
+         "windows.observer_convergence", "reconvergence_s"}
 
 
 def hil(*args: str) -> subprocess.CompletedProcess:

@@ -171,7 +171,10 @@ def test_unavailable_metrics_say_why(clean) -> None:
     assert m["max_applied_decel_mps2"] is None
     assert all(w["observer_convergence"] is None for w in m["windows"])
     assert set(m["extra"]["unavailable"]) == {"observer_convergence", "max_applied_decel_mps2",
-                                              "max_slip", "wsp_active_s"}
+                                              "max_slip", "wsp_active_s",
+                                              "max_error_after_recovery_kmh"}
+    # the capture recovers at its last flag (0.09 s) and ends 0.01 s later
+    assert "ends within 1 s" in m["extra"]["unavailable"]["max_error_after_recovery_kmh"]
     assert "φ" in m["extra"]["unavailable"]["observer_convergence"]
     # what the bus does carry is there
     assert m["max_demand_newton"] == [float(np.float32(_force(19, k))) for k in (1, 2)]

@@ -68,8 +68,11 @@ def test_metrics_explain_every_null_they_did_not_expect() -> None:
                 distance_m=1.0, final_speed_kmh=0.0, stopping_distance_m=1.0, stopped=True)
     data = strict_loads(dumps(m))
     assert data["max_abs_dl_m"] == [None]
-    # the NaN is explained; the settle time's null keeps its meaning ("never")
-    assert set(data["extra"]["unavailable"]) == {"max_abs_dl_m"}
+    # the NaN is explained; the settle time's null keeps its meaning ("never"); without
+    # an adhesion recovery the metrics after it are null, and say why
+    assert set(data["extra"]["unavailable"]) == {"max_abs_dl_m", "recovery_s",
+                                                 "reconvergence_s",
+                                                 "max_error_after_recovery_kmh"}
     assert null_paths(m.windows) == []
     back = Metrics.from_json(data)
     assert back.windows == m.windows and back.band_m == (-0.01, 0.01)

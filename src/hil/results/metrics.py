@@ -13,6 +13,11 @@ Definitions (docs/metrics.md says the same in prose, with why):
   OFF, and the largest |jerk| of the carriage body: the change of its mean acceleration
   between consecutive 100 ms windows (a passenger feels the filtered acceleration, not
   the 1 ms wiggles of a creep force).
+- after adhesion recovers (the scenario's last "adhesion recovered" event): the time
+  until every carriage stays within 0.5 km/h of v* to the end of the run
+  (reconvergence), and the largest |v_i - v*| from 1 s after it to the end. 0.5 km/h and
+  1 s are what a metro's brakes can be asked for (the real-brakes issue); the 0.1 km/h
+  band of the settle time is the paper's ideal actuators'.
 """
 
 from __future__ import annotations
@@ -33,6 +38,9 @@ TRACKING_BAND_KMH = 0.1
 OBSERVER_BAND = 0.05
 HOLD_S = 0.05  # a band entered in the last moments of a window is not "staying there"
 JERK_WINDOW_S = 0.1  # the body's acceleration is averaged over this before differencing
+RECOVERED = "adhesion recovered"  # the event label the recovery metrics start from
+RECOVERY_BAND_KMH = 0.5
+RECOVERY_GRACE_S = 1.0
 
 
 def _settle_index(ok: np.ndarray, hold: int = 1) -> int | None:
@@ -44,6 +52,8 @@ def _settle_index(ok: np.ndarray, hold: int = 1) -> int | None:
     return first if ok.size - first >= hold else None
 
 
+NO_RECOVERY = "no adhesion recovery in the run: nothing to measure after it"
+RUN_ENDS_FIRST = f"the run ends within {RECOVERY_GRACE_S:g} s of the adhesion recovery"
 NOT_FINITE = ("not a finite number: the trace lacks samples this needs (NaN in trace.csv); "
               "other nulls keep their meaning, e.g. a settle time that never came")
 
@@ -93,6 +103,12 @@ class Metrics:
     max_slip: list[float | None] | None = None  # largest |creep| of each carriage's wheel
     wsp_active_s: list[float | None] | None = None  # s with the carriage's WSP not OFF
     max_jerk_mps3: list[float | None] | None = None  # largest |jerk| of 100 ms means
+    # s, the last adhesion recovery in the run (null: none); after it, the time until
+    # every carriage is back within 0.5 km/h for good (null: never), and the tracking
+    # from 1 s after it (null: the run ends first); extra.unavailable says which null
+    recovery_s: float | None = None
+    reconvergence_s: float | None = None
+    max_error_after_recovery_kmh: float | None = None
     extra: JsonRecord | None = None  # what the harness adds: its bus report, wall time...
 
     def to_json(self) -> JsonDict:
@@ -106,6 +122,13 @@ class Metrics:
         explained = extra.get("unavailable", {})
         unexplained = {field_key(p): NOT_FINITE for p in replaced
                        if field_key(p) not in explained}
+        if self.recovery_s is None:
+            unexplained.update({k: NO_RECOVERY for k in ("recovery_s", "reconvergence_s",
+                                                         "max_error_after_recovery_kmh")
+                                if getattr(self, k) is None and k not in explained})
+        elif (self.max_error_after_recovery_kmh is None
+              and "max_error_after_recovery_kmh" not in explained):
+            unexplained["max_error_after_recovery_kmh"] = RUN_ENDS_FIRST
         if unexplained:
             extra["unavailable"] = {**explained, **unexplained}
         out["extra"] = extra
@@ -175,6 +198,7 @@ def compute_metrics(trace: Trace, *, scenario: str, harness: str, dt: float,
             within = False
         elif finite.all():
             within = True
+    recovery, reconvergence, after_recovery = _after_recovery(t, err, events, duration)
     masses = np.asarray(tr.masses)
     distance = float(tr.x[-1, 0] - tr.x[0, 0]) if len(t) else 0.0
     final_v = float(tr.v[-1, 0]) if len(t) else 0.0
@@ -202,7 +226,29 @@ def compute_metrics(trace: Trace, *, scenario: str, harness: str, dt: float,
         max_slip=[float(v) for v in np.max(np.abs(tr.slip), axis=0)],
         wsp_active_s=[float(v) * dt for v in np.sum(tr.wsp > 0.5, axis=0)],
         max_jerk_mps3=max_jerk(tr.v, dt),
+        recovery_s=recovery,
+        reconvergence_s=reconvergence,
+        max_error_after_recovery_kmh=after_recovery,
     )
+
+
+def _after_recovery(t: np.ndarray, err: np.ndarray, events: Sequence[tuple[float, str]],
+                    duration: float) -> tuple[float | None, float | None, float | None]:
+    """(the last adhesion recovery within the run, the reconvergence s after it, max
+    |v - v*| km/h from RECOVERY_GRACE_S after it); None where there is no recovery, it
+    never comes back or the run ends first (a NaN in the trace is out of the band)."""
+    recovered = [e for e, label in events if label == RECOVERED and 0.0 < e < duration]
+    if not recovered or not len(t):
+        return None, None, None
+    r0 = max(recovered)
+    sel = t >= r0 - 1e-9
+    with np.errstate(invalid="ignore"):
+        ok = np.all(np.abs(err[sel]) < RECOVERY_BAND_KMH * MS_PER_KMH, axis=1)
+    back = _settle_index(ok)
+    reconvergence = None if back is None else max(round(float(t[sel][back] - r0), 9), 0.0)
+    late = t >= r0 + RECOVERY_GRACE_S - 1e-9
+    worst = float(np.max(np.abs(err[late])) / MS_PER_KMH) if late.any() else None
+    return r0, reconvergence, worst
 
 
 def max_jerk(v: np.ndarray, dt: float, window: float = JERK_WINDOW_S) -> list[float | None]:
@@ -283,4 +329,11 @@ def format_table(m: Metrics) -> str:
     lines.append(f"distance {_cell(m.distance_m, '.2f')} m, final speed "
                  f"{_cell(m.final_speed_kmh, '.3f')} km/h, "
                  f"stopping distance {_cell(m.stopping_distance_m, '.2f')} m ({stop})")
+    if m.recovery_s is not None:
+        tracking = ("- (the run ends within the second)" if m.max_error_after_recovery_kmh
+                    is None else _fmt(m.max_error_after_recovery_kmh, " km/h", 3))
+        lines.append(f"after adhesion recovers at {m.recovery_s:g} s: within "
+                     f"{RECOVERY_BAND_KMH:g} km/h of v* "
+                     f"after {_fmt(m.reconvergence_s, ' s')}; max |v - v*| from "
+                     f"{RECOVERY_GRACE_S:g} s after it {tracking}")
     return "\n".join(lines)

@@ -1,0 +1,81 @@
+"""The metrics after adhesion recovers: reconvergence within 0.5 km/h, and the tracking
+from 1 s after the last recovery (docs/metrics.md), on traces whose answer is known."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hil.results.metrics import compute_metrics, format_table
+from hil.results.trace import Trace
+from plant.units import MS_PER_KMH
+
+DT = 0.01
+
+
+def _trace(errors_kmh: np.ndarray) -> Trace:
+    """A 2-carriage trace with v - v* = errors_kmh (steps x 2), everything else 0."""
+    steps = errors_kmh.shape[0]
+    tr = Trace.allocate(2, steps, (1.0, 1.0))
+    for name in tr._array_names():
+        getattr(tr, name)[:] = 0.0
+    tr.t[:] = np.arange(steps) * DT
+    tr.v_ref[:] = 20.0
+    tr.v[:] = 20.0 + errors_kmh * MS_PER_KMH
+    tr.length = steps
+    return tr
+
+
+def _metrics(tr: Trace, events):
+    return compute_metrics(tr, scenario="synthetic", harness="reference", dt=DT,
+                           events=events, band=(-0.01, 0.01), decel=1.0)
+
+
+def test_reconvergence_and_tracking_after_the_last_recovery():
+    err = np.zeros((1000, 2))  # 10 s
+    err[300:600, 1] = 3.0  # off the curve while adhesion is low (3..4 s) and after it
+    err[600:650, 0] = -0.6  # carriage 1 out of 0.5 km/h until 6.5 s
+    err[650:700, 0] = 0.3  # back inside, and from recovery + 1 s (5 s) on: 0.3 at worst
+    err[800, 1] = 0.45
+    events = [(3.0, "adhesion loss"), (4.0, "adhesion recovered")]
+    m = _metrics(_trace(err), events)
+    assert m.reconvergence_s == pytest.approx(2.5)  # 6.5 s - 4 s
+    assert m.max_error_after_recovery_kmh == pytest.approx(3.0)  # carriage 2 until 6 s
+    err[500:600, 1] = 0.2
+    m = _metrics(_trace(err), events)
+    assert m.max_error_after_recovery_kmh == pytest.approx(0.6)  # from 5 s on
+    assert "within 0.5 km/h of v* after 2.5 s" in format_table(m)
+
+
+def test_no_recovery_or_no_return_is_null_with_a_reason():
+    err = np.zeros((500, 2))
+    m = _metrics(_trace(err), [(1.0, "disturbance on")])
+    assert m.recovery_s is None
+    assert m.reconvergence_s is None and m.max_error_after_recovery_kmh is None
+    assert "after adhesion recovers" not in format_table(m)  # no recovery, no line
+    why = m.to_json()["extra"]["unavailable"]
+    assert why["reconvergence_s"] == why["max_error_after_recovery_kmh"] == \
+        "no adhesion recovery in the run: nothing to measure after it"
+    err[300:, 0] = 1.0  # never back
+    m = _metrics(_trace(err), [(1.0, "adhesion loss"), (2.0, "adhesion recovered")])
+    assert m.recovery_s == 2.0 and m.reconvergence_s is None  # never: null means so
+    assert m.max_error_after_recovery_kmh == pytest.approx(1.0)
+    assert "recovers at 2 s: within 0.5 km/h of v* after never" in format_table(m)
+    assert "reconvergence_s" not in m.to_json()["extra"].get("unavailable", {})
+    # recovered 0.5 s before the end: back at once, and no second after it to judge
+    m = _metrics(_trace(np.zeros((500, 2))), [(1.0, "adhesion loss"),
+                                              (4.5, "adhesion recovered")])
+    assert m.reconvergence_s == 0.0 and m.max_error_after_recovery_kmh is None
+    assert m.to_json()["extra"]["unavailable"] == {
+        "max_error_after_recovery_kmh": "the run ends within 1 s of the adhesion recovery"}
+    assert "after 0 s; max |v - v*| from 1 s after it - (the run ends within the second)" \
+        in format_table(m)
+    # a NaN in the trace (a lost frame) is out of the band and never a number in the JSON
+    err = np.zeros((500, 2))
+    err[400, 1] = math.nan
+    m = _metrics(_trace(err), [(1.0, "adhesion loss"), (2.0, "adhesion recovered")])
+    assert m.reconvergence_s == pytest.approx(2.01)
+    out = json.loads(json.dumps(m.to_json(), allow_nan=False))
+    assert out["max_error_after_recovery_kmh"] is None
+    assert "max_error_after_recovery_kmh" in out["extra"]["unavailable"]
