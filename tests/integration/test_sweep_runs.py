@@ -4,6 +4,7 @@ Monte Carlo and one-axis figures."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -76,6 +77,13 @@ def test_stability_map_marks_unstable_exactly_past_the_bound(tmp_path):
     unstable = [r for r in rows if r["status"] == "unstable"]
     assert unstable and all(r["reason"].startswith("runaway at t = ") for r in unstable)
     assert all(r["max_abs_dl_m"] == "" for r in unstable)  # no metric from a runaway
+    # the log keeps when each ran away (the figures write it in small maps), as the reason
+    log = [json.loads(line) for line in (out / "points.jsonl").read_text().splitlines()]
+    for record in log:
+        if record["status"] == "unstable":
+            assert record["reason"].startswith(f"runaway at t = {record['runaway_s']:.6g} s")
+        else:
+            assert "runaway_s" not in record
     assert (out / "heatmap_max_abs_dl_m.png").stat().st_size > 20_000
     assert (out / "results.parquet").exists()
 
@@ -194,7 +202,8 @@ def test_one_axis_sweep_draws_lines_and_list_names_the_studies(tmp_path):
     res = subprocess.run([sys.executable, "-m", "hil", "sweep", "--list"], capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 0
-    assert "stability-map     400 points" in res.stdout and "train-length" in res.stdout
+    assert re.search(r"^stability-map +400 points  case 1", res.stdout, re.M), res.stdout
+    assert re.search(r"^law-frontier-paper-retuned +36 points  case2-metro", res.stdout, re.M)
 
 
 def _read_csv(path):
@@ -309,3 +318,33 @@ def resources_text(name: str) -> str:
     from importlib import resources
 
     return (resources.files("hil.sweep") / "builtin" / f"{name}.toml").read_text("utf-8")
+
+
+def test_sweep_json_is_one_object_and_quiet_is_silent(small_file, tmp_path):
+    """hil sweep takes --json and -q like every command: the result (counts, files,
+    summary.json) as one object on stdout, nothing on stderr with -q; --list too."""
+    out = tmp_path / "json"
+    res = subprocess.run([sys.executable, "-m", "hil", "sweep", str(small_file), "--out",
+                          str(out), "--workers", "1", "--no-figures", "--json", "-q"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr == ""
+    data = json.loads(res.stdout)
+    assert data["command"] == "sweep" and data["exit_code"] == 0
+    assert data["name"] == "small-map" and data["points"] == data["ran"] == 40
+    assert data["counts"]["ok"] + data["counts"]["unstable"] == 40
+    assert data["summary"] == json.loads((out / "summary.json").read_text())
+    assert "results.csv" in data["files"] and data["out"] == str(out)
+    listed = subprocess.run([sys.executable, "-m", "hil", "sweep", "--list", "--json"],
+                            capture_output=True, text=True, timeout=120)
+    studies = {s["name"]: s for s in json.loads(listed.stdout)["studies"]}
+    assert studies["law-frontier-predictive"]["points"] == 36
+    assert studies["stability-map"]["description"].startswith("case 1")
+    bad = subprocess.run([sys.executable, "-m", "hil", "sweep", str(tmp_path / "no.toml"),
+                          "--json"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and json.loads(bad.stdout)["error"]["type"] == "SweepError"
+    for args in ([], ["bus-cycle", "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"]):
+        usage = subprocess.run([sys.executable, "-m", "hil", "sweep", *args, "--json"],
+                               capture_output=True, text=True, timeout=120)
+        assert usage.returncode == 2, usage.stderr
+        assert json.loads(usage.stdout)["error"]["type"] == "UsageError"

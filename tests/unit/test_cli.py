@@ -16,7 +16,7 @@ from hil.cli import build_parser, main
 from hil.commands.common import json_text
 
 #: Commands written before these rules, by other hands; they take --json on their own.
-OWN_OUTPUT = {"feasibility", "sweep"}
+OWN_OUTPUT = {"feasibility"}
 
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:

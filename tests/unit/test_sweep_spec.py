@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import tomllib
+from dataclasses import replace
 
 import pytest
 
@@ -258,3 +259,254 @@ def test_a_heat_map_draws_an_uneven_list_as_equal_labelled_cells():
     assert _positions(even, cells=True)[1] is None
     ranged = Axis("run.dt", (0.001, 0.002, 0.005), "linear")
     assert _positions(ranged, cells=True)[1] is None
+
+
+PAIRED = """
+name = "paired"
+base = "case2-metro"
+metrics = ["max_abs_dl_m", "reconvergence_s"]
+
+[set]
+"run.end" = 5.0
+
+[[axis]]
+key = "run.dt"
+values = [0.001, 0.002]
+with = { "adhesion.substeps" = [1, 2] }
+
+[[axis]]
+key = "actuator.friction.t_a"
+values = [0.15, 0.3]
+[axis.with]
+"actuator.electric.time_constant" = [0.01, 0.05]
+"""
+
+
+def test_paired_keys_move_with_their_axis_value():
+    """`with` sets other keys, one value per axis value: the points and their ids stay
+    the axes', each point's scenario and table row carry the paired values too."""
+    from hil.sweep.store import columns, rows
+
+    sweep = load_sweep_text(PAIRED, "paired.toml")
+    points = plan(sweep)
+    assert [p.params for p in points][1] == (("run.dt", 0.001),
+                                             ("actuator.friction.t_a", 0.3))
+    assert columns(sweep)[1:5] == ["run.dt", "adhesion.substeps", "actuator.friction.t_a",
+                                   "actuator.electric.time_constant"]
+    seen = set()
+    for p in points:
+        s = point_scenario(sweep, p)
+        params = dict(p.params)
+        assert s.params.brakes.substeps == round(params["run.dt"] / 0.001)
+        motor = s.params.brakes.actuators[1]
+        tau = {0.15: 0.01, 0.3: 0.05}[params["actuator.friction.t_a"]]
+        assert motor.electric.time_constant == tau
+        assert motor.friction.dead_time == pytest.approx(params["actuator.friction.t_a"]
+                                                         - 0.125)
+        seen.add((s.dt, motor.electric.time_constant))
+    assert len(seen) == 4
+    table = rows(sweep, points, {p.id: {"metrics": {}, "status": OK, "reason": ""}
+                                 for p in points})
+    assert table[3]["adhesion.substeps"] == 2
+    assert table[3]["actuator.electric.time_constant"] == 0.05
+    # the fingerprint sees the paired values: a resumed sweep cannot mix two pairings
+    other = load_sweep_text(PAIRED.replace("[0.01, 0.05]", "[0.01, 0.06]"), "paired.toml")
+    assert other.fingerprint() != sweep.fingerprint()
+
+
+@pytest.mark.parametrize(("edit", "key", "reason"), [
+    (("[0.01, 0.05]", "[0.01]"), "axis[1].with.actuator.electric.time_constant",
+     "1 value(s) for the 2 values of axis 'actuator.friction.t_a': give one for each"),
+    (('"actuator.electric.time_constant"', '"actuator.electric.time_constnt"'),
+     "axis[1].with.actuator.electric.time_constnt", "is not a key of the base scenario"),
+    (('"adhesion.substeps"', '"run.dt"'), "axis[0].with.run.dt",
+     "swept twice (also at axis[0].key)"),
+    (('"adhesion.substeps"', '"actuator.friction.t_a"'), "axis[1].key",
+     "'actuator.friction.t_a' is swept twice (also at axis[0].with.actuator.friction.t_a)"),
+    (('"run.end" = 5.0', '"run.end" = 5.0\n"run.dt" = 0.001'), "axis[0].key",
+     "'run.dt' is also in [set]: set it or sweep it, not both"),
+    (("values = [0.15, 0.3]", "linear = { start = 0.15, stop = 0.15, num = 2 }"),
+     "axis[1].linear", "a value repeats"),
+    (("values = [0.15, 0.3]", "values = [0.15, nan]"), "axis[1].values", "not finite"),
+    (('"run.end" = 5.0', '"run.end" = 5.0\n"adhesion.substeps" = 3'),
+     "axis[0].with.adhesion.substeps", "also in [set]"),
+    (('"adhesion.substeps"', '"train.carriages"'), "axis[0].with.train.carriages",
+     "can be an axis, not a paired key"),
+    (("values = [0.15, 0.3]", "values = [0.15, 0.15]"), "axis[1].values", "a value repeats"),
+    (("values = [0.001, 0.002]", 'random = { dist = "uniform", low = 0.001, high = 0.002 }'),
+     "axis[0].with", "a random axis draws its values"),
+    (("with = { \"adhesion.substeps\" = [1, 2] }", "with = {}"), "axis[0].with",
+     "empty: name at least one key"),
+    (("[0.01, 0.05]", "[0.01, [0.05]]"), "axis[1].with.actuator.electric.time_constant",
+     "expected a list of numbers"),
+])
+def test_bad_paired_keys_are_named(edit, key, reason):
+    old, new = edit
+    assert old in PAIRED, old
+    text = PAIRED.replace(old, new, 1)
+    if "random" in new:
+        text += "\n[monte_carlo]\nsamples = 2\nseed = 1\n"
+    with pytest.raises(SweepError) as info:
+        load_sweep_text(text, "paired.toml")
+    assert info.value.key == key, str(info.value)
+    assert reason in str(info.value)
+
+
+def test_stable_gains_can_scale_alpha1_and_k_together():
+    """scale = "alpha1_and_k": one factor on both, to the margin; alpha1 alone by default;
+    points already within the margin keep their gains."""
+    from ecu.stability import stability_ratio
+
+    text = GOOD.replace("[[axis]]", '[stable_gains]\nmargin = 0.5\nscale = "alpha1_and_k"'
+                                    "\n\n[[axis]]", 1)
+    sweep = load_sweep_text(text, "both.toml")
+    base = load_scenario("case1").gains
+    for p in plan(sweep):
+        s = point_scenario(sweep, p)
+        alpha1 = dict(p.params)["controller.alpha1"]
+        assert s.gains.alpha1 / alpha1 == pytest.approx(s.gains.k / base.k)
+        assert stability_ratio(s.gains, s.n, s.dt) == pytest.approx(
+            min(0.5, stability_ratio(replace(base, alpha1=alpha1), s.n, s.dt)))
+    alone = load_sweep_text(text.replace('scale = "alpha1_and_k"', 'scale = "alpha1"'))
+    assert alone.stable_scale == "alpha1" and alone.fingerprint() != sweep.fingerprint()
+    assert alone.fingerprint() == load_sweep_text(
+        text.replace('scale = "alpha1_and_k"\n', "")).fingerprint()  # the default
+    with pytest.raises(SweepError, match=r"stable_gains.scale: expected one of 'alpha1', "
+                                         r"'alpha1_and_k', got 'k'"):
+        load_sweep_text(text.replace('"alpha1_and_k"', '"k"'))
+    with pytest.raises(SweepError, match=r"stable_gains.margin: missing"):
+        load_sweep_text(text.replace("margin = 0.5\n", ""))
+
+
+def test_the_frontier_studies_build_the_frontier_of_docs_paper_notes():
+    """law-frontier-*: case 2 on metro brakes from a steady start, over dt (wheel steps
+    of 1 ms) and the EN 14531 delay t_a (the ED's lag with it), 36 points each."""
+    for law, name in (("paper", "law-frontier-paper"), ("paper", "law-frontier-paper-retuned"),
+                      ("predictive", "law-frontier-predictive")):
+        sweep = load_sweep(name)
+        points = plan(sweep)
+        assert len(points) == 36
+        for p in (points[0], points[-1], points[15]):
+            s = point_scenario(sweep, p)
+            params = dict(p.params)
+            assert s.law == law and s.dt == params["run.dt"] and s.n == 6
+            assert s.params.brakes.substeps == round(s.dt / 0.001)
+            assert all(v == s.curve.v0 for v in s.v0)  # a steady start
+            dead = params["actuator.friction.t_a"] - 0.125
+            for a in s.params.brakes.actuators:
+                assert a.friction.dead_time == pytest.approx(dead)
+                assert a.friction.rise_time == pytest.approx(1.25)
+                if a.electric is not None:
+                    assert a.electric.time_constant == pytest.approx(0.05 * dead / 0.175)
+        if name.endswith("retuned"):
+            from ecu.stability import stability_ratio
+
+            s = point_scenario(sweep, points[-1])  # 40 ms
+            assert stability_ratio(s.gains, s.n, s.dt) == pytest.approx(0.5)
+
+
+def test_small_heat_maps_write_their_numbers_and_runaway_times(tmp_path):
+    """Up to ANNOTATE_CELLS cells a heat map writes each value in its cell, and an
+    unstable point when it ran away."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from hil.sweep.figures import _annotate
+
+    fig, ax = plt.subplots()
+    z = np.array([[0.1234, np.nan], [2.0, 3.0]])
+    mesh = ax.pcolormesh([0, 1, 2], [0, 1, 2], np.ma.masked_invalid(z))
+    status = np.array([[OK, "unstable"], [OK, OK]], dtype=object)
+    runaway = np.array([[np.nan, 11.266], [np.nan, np.nan]])
+    _annotate(ax, mesh, z, status, runaway, np.array([0.0, 1, 2]), np.array([0.0, 1, 2]),
+              (False, False))
+    texts = {(t.get_position(), t.get_text()) for t in ax.texts}
+    assert texts == {((0.5, 0.5), "0.123"), ((1.5, 0.5), "ran away\n11.3 s"),
+                     ((0.5, 1.5), "2"), ((1.5, 1.5), "3")}
+    plt.close(fig)
+
+
+def test_the_stiffness_frontier_sets_every_coupler():
+    sweep = load_sweep("law-frontier-stiffness")
+    points = plan(sweep)
+    assert len(points) == 30
+    s = point_scenario(sweep, points[-1])
+    assert s.law == "predictive" and s.dt == 0.01
+    assert set(s.params.stiffness) == {1e7} and len(s.params.stiffness) == 5
+    assert all(v == s.curve.v0 for v in s.v0)
+    assert s.params.brakes.actuators[0].friction.dead_time == pytest.approx(0.5)
+
+
+def test_stability_ratio_and_alpha1_are_the_points_own_law_s():
+    """A predictive-law point reports the predictive law's bound and α1, not the paper's
+    defaults; [stable_gains], which caps the paper's gains, refuses another law."""
+    from hil.sweep.pointmetrics import extract
+
+    sweep = load_sweep("law-frontier-predictive")
+    s = point_scenario(sweep, plan(sweep)[-1])  # dt = 40 ms
+    g = s.active_gains
+    out = extract(("stability_ratio", "alpha1"), None, s)
+    assert out["alpha1"] == g.alpha1 == 0.2
+    assert out["stability_ratio"] == pytest.approx((6 * g.alpha1 + 4 * g.beta + g.k) * 0.04 / 2)
+    assert s.stability().stable
+    text = PAIRED.replace('base = "case2-metro"', 'base = "case2-metro-predictive"')
+    with pytest.raises(SweepError) as info:
+        load_sweep_text(text + "\n[stable_gains]\nmargin = 0.9\n", "p.toml")
+    assert str(info.value) == ("p.toml: stable_gains.margin: caps the paper's gains by its "
+                               "discrete-time bound; the base case2-metro-predictive runs "
+                               "the predictive law")
+
+
+def test_a_bit_rate_axis_takes_pairs_and_rows_keep_when_a_point_ran_away():
+    """Pairs stay with their bit rate after 5e5 becomes 500000; the table's rows carry
+    the paired values and, for an unstable point, its runaway_s (the heat map's label)."""
+    from hil.sweep.store import rows
+
+    text = (GOOD.replace('key = "run.dt"', 'key = "bus.bitrate"')
+            .replace("linear = { start = 0.0005, stop = 0.001, num = 3 }",
+                     'values = [0, 5e5]\nwith = { "controller.k" = [30.0, 20.0] }')
+            .replace("[set]", '[harness]\nkind = "embedded"\nbus = "simcan"\n\n[set]'))
+    sweep = load_sweep_text(text, "rates.toml")
+    points = plan(sweep)
+    assert point_scenario(sweep, points[1]).gains.k == 20.0  # 500000's pair
+    records = {p.id: {"metrics": {}, "status": "unstable" if p.index == 1 else OK,
+                      "reason": "", **({"runaway_s": 0.25} if p.index == 1 else {})}
+               for p in points}
+    table = rows(sweep, points, records)
+    assert [r["controller.k"] for r in table] == [30.0, 20.0, 30.0, 20.0]
+    assert table[1]["runaway_s"] == 0.25 and "runaway_s" not in table[0]
+
+
+def test_a_heat_map_labels_its_cells_from_the_table(tmp_path, monkeypatch):
+    """heat_map hands the table's values and runaway times to the cells, under the
+    100-cell limit, and names the paired keys under the axis label."""
+    import matplotlib.pyplot as plt
+
+    from hil.sweep import figures
+    from hil.sweep.store import rows
+
+    sweep = load_sweep_text(PAIRED, "paired.toml")
+    points = plan(sweep)
+    records = {p.id: {"metrics": {"max_abs_dl_m": 0.005 if p.index == 0 else 0.5 + p.index},
+                      "status": "unstable" if p.index == 3 else OK, "reason": "",
+                      **({"runaway_s": 7.8} if p.index == 3 else {})} for p in points}
+    table = rows(sweep, points, records)
+    kept = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: kept.append(fig) or path.name)
+    figures.heat_map(tmp_path, sweep, table, "max_abs_dl_m")
+    ax = kept[0].axes[0]
+    assert sorted(t.get_text() for t in ax.texts) == ["0.005", "1.5", "2.5",
+                                                       "ran away\n7.8 s"]
+    # the one point within the scenario's ±1 cm band is outlined, and the legend counts it
+    from matplotlib.patches import Rectangle
+
+    outlined = [r for r in ax.patches if isinstance(r, Rectangle) and r.get_linewidth() == 2.2]
+    assert len(outlined) == 1 and outlined[0].get_facecolor()[3] == 0  # an outline only
+    cell = outlined[0]  # point 0's: dt 1 ms, t_a 150 ms
+    assert (cell.get_x() + cell.get_width() / 2, cell.get_y() + cell.get_height() / 2) == \
+        pytest.approx((1.0, 150.0))
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "within the band (max |Δl| < 1 cm): 1" in legend
+    assert ax.get_xlabel().endswith("\nwith adhesion.substeps")
+    assert ax.get_ylabel().endswith("\nwith actuator.electric.time_constant")
+    plt.close(kept[0])

@@ -10,12 +10,14 @@ it. docs/sweep.md describes the file format.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 from pathlib import Path
 
-from hil.commands.common import positive_int
+from hil.commands.common import UsageError, add_output_args, emit, note, positive_int
 from hil.sweep import builtin_sweeps, load_sweep, run_sweep
+from hil.sweep.runner import SUMMARY
 
 
 def add_subparser(subparsers) -> None:
@@ -36,6 +38,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--restart", action="store_true",
                    help="discard the points DIR already holds and run them all again")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    add_output_args(p)
     p.set_defaults(func=run)
 
 
@@ -46,36 +49,46 @@ def _interrupt(signum, frame) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.list:
-        for name in builtin_sweeps():
-            s = load_sweep(name)
-            from hil.sweep.points import plan
+        from hil.sweep.points import plan
 
-            print(f"{name:<16} {len(plan(s)):>4} points  {s.description}")
+        studies = [(name, load_sweep(name)) for name in builtin_sweeps()]
+        width = max(len(name) for name, _ in studies)
+        emit(args, lambda: "\n".join(f"{name:<{width}} {len(plan(s)):>4} points  "
+                                     f"{s.description}" for name, s in studies),
+             lambda: {"command": "sweep", "studies": [
+                 {"name": name, "points": len(plan(s)), "description": s.description}
+                 for name, s in studies]})
         return 0
-    if not args.sweep:
-        print("hil sweep: give a sweep file or a built-in study (hil sweep --list)",
-              file=sys.stderr)
-        return 2
-    if args.workers is not None and args.workers < 1:
-        print(f"hil sweep: --workers must be at least 1, got {args.workers}", file=sys.stderr)
-        return 2
+    if not args.sweep:  # (--workers < 1 is refused by positive_int)
+        raise UsageError("give a sweep file or a built-in study (hil sweep --list)")
     if args.scheduler and args.workers:
-        print("hil sweep: --workers is for the local pool; the cluster's workers are its own",
-              file=sys.stderr)
-        return 2
+        raise UsageError("--workers is for the local pool; the cluster's workers "
+                         "are its own")
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
     signal.signal(signal.SIGTERM, _interrupt)  # stop like Ctrl-C: the log is kept, resumable
     try:
         result = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler,
-                           restart=args.restart, figures=not args.no_figures)
+                           restart=args.restart, figures=not args.no_figures,
+                           progress=False if args.quiet else None)
     except KeyboardInterrupt:
-        print(f"\nhil sweep: interrupted; the points done are in {out}/points.jsonl: run the "
-              "same command again to finish the rest", file=sys.stderr)
+        message = (f"interrupted; the points done are in {out}/points.jsonl: run the same "
+                   "command again to finish the rest")
+        print(f"\nhil sweep: {message}", file=sys.stderr)
+        if args.json:
+            emit(args, str, lambda: {"command": "sweep", "exit_code": 130, "error": {
+                "type": "KeyboardInterrupt", "message": message}, "out": str(out)})
         return 130
     c = result.counts
-    print(f"{sweep.name}: {result.points} points ({result.skipped} already done, "
-          f"{result.ran} run on {result.backend} in {result.wall_time:.1f} s): "
-          f"{c['ok']} ok, {c['unstable']} unstable, {c['failed']} failed")
-    print(f"wrote {out}/ ({', '.join(result.files)})", file=sys.stderr)
+    emit(args, lambda: (f"{sweep.name}: {result.points} points ({result.skipped} already "
+                        "done, " + (f"{result.ran} run on {result.backend}" if result.ran
+                                    else "none to run")
+                        + f" in {result.wall_time:.1f} s): {c['ok']} ok, "
+                        f"{c['unstable']} unstable, {c['failed']} failed"),
+         lambda: {"command": "sweep", "exit_code": 0, "name": sweep.name, "out": str(out),
+                  "points": result.points, "ran": result.ran, "skipped": result.skipped,
+                  "counts": c, "backend": result.backend,
+                  "wall_time_s": result.wall_time, "files": result.files,
+                  "summary": json.loads((out / SUMMARY).read_text(encoding="utf-8"))})
+    note(args, f"wrote {out}/ ({', '.join(result.files)})")
     return 0

@@ -21,6 +21,7 @@ from matplotlib.colors import LogNorm
 from matplotlib.patches import Patch, Rectangle
 
 from ecu.stability import stability_ratio
+from hil.scenario import Scenario
 from hil.sweep.pointmetrics import BUS_METRICS, METRICS
 from hil.sweep.points import FAILED, OK, UNSTABLE, Point, point_scenario
 from hil.sweep.spec import Axis, Sweep
@@ -39,9 +40,15 @@ AXIS_LABELS = {
     "train.carriages": ("carriages n", "", 1.0),
     "curve.v0_kmh": ("initial speed v*(0)", "km/h", 1.0),
     "curve.decel_kmh_per_s": ("desired deceleration a_r", "km/(h·s)", 1.0),
-    "train.stiffness": ("coupler stiffness κ", "N/m", 1.0),
+    "train.stiffness": ("coupler stiffness κ", "kN/m", 1e-3),
     "bus.bitrate": ("CAN bit rate (0: ideal)", "kbit/s", 1e-3),
+    "actuator.friction.t_a": ("friction brake delay t_a (EN 14531)", "ms", 1e3),
+    "actuator.friction.t_ab": ("friction brake build-up t_ab (EN 14531)", "ms", 1e3),
+    "actuator.jerk_limit": ("jerk limit", "m/s³", 1.0),
+    "actuator.electric.time_constant": ("ED brake time constant", "ms", 1e3),
 }
+#: A heat map writes each cell's value in it up to this many cells
+ANNOTATE_CELLS = 100
 #: Axis keys the bound depends on, and the name of the quantity in it
 BOUND_KEYS = {"run.dt": "dt", "controller.alpha1": "alpha1", "controller.k": "k",
               "controller.pinning": "pinning", "train.carriages": "n"}
@@ -50,6 +57,14 @@ BOUND_KEYS = {"run.dt": "dt", "controller.alpha1": "alpha1", "controller.k": "k"
 def axis_label(key: str) -> tuple[str, float]:
     label, unit, scale = AXIS_LABELS.get(key, (key, "", 1.0))
     return (f"{label} [{unit}]" if unit else label), scale
+
+
+def _axis_title(axis: Axis) -> tuple[str, float]:
+    """The axis' label, naming the keys paired with it (they move along, unseen)."""
+    label, scale = axis_label(axis.key)
+    if axis.paired:
+        label += "\nwith " + ", ".join(k for k, _ in axis.paired)
+    return label, scale
 
 
 def metric_label(name: str) -> str:
@@ -94,15 +109,28 @@ def _edges(centres: np.ndarray, log: bool) -> np.ndarray:
     return 10.0 ** mid if log else mid
 
 
+def _base_scenario(sweep: Sweep) -> Scenario | None:
+    """The sweep's base with [set] applied, or None when it does not load (then a figure
+    draws no bound and no band)."""
+    try:
+        return point_scenario(sweep, Point(-1, ()))
+    except Exception:
+        return None
+
+
+def _centres(edges: np.ndarray, log: bool) -> np.ndarray:
+    """Cell centres between edges (geometric on a log axis), where a cell's text goes."""
+    return np.sqrt(edges[:-1] * edges[1:]) if log else (edges[:-1] + edges[1:]) / 2
+
+
 def _bound_ratio(sweep: Sweep, keys: list[str], meshes: list[np.ndarray]
                  ) -> tuple[np.ndarray, str] | None:
     """The stability ratio over a mesh of the bound's inputs, the rest from the base, and
     the legend naming the fixed values."""
     if sweep.stable_margin is not None or not all(k in BOUND_KEYS for k in keys):
         return None
-    try:
-        base = point_scenario(sweep, Point(-1, ()))
-    except Exception:  # the base itself does not load: no boundary to draw
+    base = _base_scenario(sweep)
+    if base is None or base.law != "paper":  # the bound drawn is the paper's
         return None
     swept = {BOUND_KEYS[k] for k in keys}
     fixed = [f"{name} = {value:g}{unit}" for name, value, unit in (
@@ -123,8 +151,8 @@ def _bound_ratio(sweep: Sweep, keys: list[str], meshes: list[np.ndarray]
 def heat_map(out: Path, sweep: Sweep, table: list[dict], metric: str) -> str:
     ax_x, ax_y = sweep.grid_axes[0], sweep.grid_axes[1]
     (xs, xticks), (ys, yticks) = _positions(ax_x, cells=True), _positions(ax_y, cells=True)
-    xlabel, xscale = axis_label(ax_x.key)
-    ylabel, yscale = axis_label(ax_y.key)
+    xlabel, xscale = _axis_title(ax_x)
+    ylabel, yscale = _axis_title(ax_y)
     if xticks is not None:  # cells at indices, labelled: the unit's scale is in the labels
         xscale = 1.0
     if yticks is not None:
@@ -133,12 +161,15 @@ def heat_map(out: Path, sweep: Sweep, table: list[dict], metric: str) -> str:
     index = {(row[ax_x.key], row[ax_y.key]): row for row in table}
     z = np.full((len(ys), len(xs)), np.nan)
     status = np.full((len(ys), len(xs)), "", dtype=object)
+    runaway = np.full((len(ys), len(xs)), np.nan)
     for i, xv in enumerate(ax_x.values):
         for j, yv in enumerate(ax_y.values):
             row = index.get((xv, yv))
             if row is None:
                 continue
             status[j, i] = row["status"]
+            if row.get("runaway_s") is not None:
+                runaway[j, i] = float(row["runaway_s"])
             value = row.get(metric)
             if row["status"] == OK and value is not None:
                 z[j, i] = float(value)
@@ -161,6 +192,24 @@ def heat_map(out: Path, sweep: Sweep, table: list[dict], metric: str) -> str:
         if len(cells):
             handles.append(Patch(facecolor=face, edgecolor="#555555", hatch=hatch,
                                  label=f"{label}: {len(cells)}"))
+    if z.size <= ANNOTATE_CELLS:
+        _annotate(ax, mesh, z, status, runaway, xe, ye, (xlog, ylog))
+    band = _coupler_band(sweep) if metric == "max_abs_dl_m" else None
+    if band is not None:  # where the band held, the question a map of |Δl| asks
+        held = np.argwhere((status == OK) & np.isfinite(z) & (z < band))
+        label = f"within the band (max |Δl| < {band * 100:g} cm): {len(held)}"
+        if z.size <= ANNOTATE_CELLS:  # each cell outlined
+            for j, i in held:
+                ax.add_patch(Rectangle((xe[i], ye[j]), xe[i + 1] - xe[i],
+                                       ye[j + 1] - ye[j], facecolor="none",
+                                       edgecolor="#e8e8e8", lw=2.2))
+            handles.append(Patch(facecolor="none", edgecolor="#888888", lw=2.2, label=label))
+        elif 0 < len(held) < np.isfinite(z).sum():  # a large map: the band's contour
+            ax.contour(_centres(xe, xlog), _centres(ye, ylog), np.ma.masked_invalid(z),
+                       levels=[band], colors="white", linewidths=1.6)
+            handles.append(plt.Line2D([], [], color="#888888", lw=1.6, label=label))
+        else:  # all or none of the points that ran: no line to draw, the count says it
+            handles.append(plt.Line2D([], [], ls="", label=label))
     empty = np.argwhere((status == OK) & ~np.isfinite(z))
     if len(empty):  # ran to the end but the metric is undefined (never settled, say)
         cx, cy = (xe[:-1] + xe[1:]) / 2, (ye[:-1] + ye[1:]) / 2
@@ -197,10 +246,39 @@ def heat_map(out: Path, sweep: Sweep, table: list[dict], metric: str) -> str:
     return _save(fig, out / f"heatmap_{metric}.png")
 
 
+def _coupler_band(sweep: Sweep) -> float | None:
+    """The half-width every |Δl| must stay below (the narrower side of the base's
+    [θ1, θ2]); None when an axis moves the band or the base does not load."""
+    if any(k.startswith("controller.theta") for a in sweep.axes for k in a.keys):
+        return None
+    base = _base_scenario(sweep)
+    if base is None:
+        return None
+    width = min(-base.gains.theta1, base.gains.theta2)
+    return width if np.isfinite(width) and width > 0 else None
+
+
+def _annotate(ax, mesh, z: np.ndarray, status: np.ndarray, runaway: np.ndarray,
+              xe: np.ndarray, ye: np.ndarray, logs: tuple[bool, bool]) -> None:
+    """Each cell's value written in it (three digits), and when an unstable point ran
+    away: a small map is read for its numbers, not only its colours."""
+    cx, cy = _centres(xe, logs[0]), _centres(ye, logs[1])
+    for j, i in np.ndindex(z.shape):
+        if np.isfinite(z[j, i]):
+            r, g, b, _ = mesh.cmap(mesh.norm(z[j, i]))
+            dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
+            ax.text(cx[i], cy[j], f"{z[j, i]:.3g}", ha="center", va="center", fontsize=7,
+                    color="white" if dark else "black")
+        elif status[j, i] == UNSTABLE and np.isfinite(runaway[j, i]):
+            ax.text(cx[i], cy[j], f"ran away\n{runaway[j, i]:.3g} s", ha="center",
+                    va="center", fontsize=6.5, color="black",
+                    bbox={"facecolor": "white", "alpha": 0.7, "lw": 0, "pad": 1})
+
+
 def line_plots(out: Path, sweep: Sweep, table: list[dict]) -> str:
     axis = sweep.grid_axes[0]
     xs, ticks = _positions(axis)
-    xlabel, xscale = axis_label(axis.key)
+    xlabel, xscale = _axis_title(axis)
     by_value = {row[axis.key]: row for row in table}
     fig, axes = plt.subplots(len(sweep.metrics), 1, figsize=(7.5, 2.4 * len(sweep.metrics) + 0.6),
                              sharex=True, squeeze=False)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from ecu.stability import stability_ratio
+from ecu.stability import STEP_LIMIT, stability_ratio
 from hil.results.metrics import Metrics
 from hil.scenario import Scenario
 
@@ -41,7 +41,15 @@ def _settle_worst(m: Metrics) -> float | None:
 
 
 def _ratio(s: Scenario) -> float:
-    return stability_ratio(s.gains, s.n, s.dt, s.switches)
+    """The point's law's discrete-time bound over its limit (ecu.laws.check): the paper's
+    (α1(n + a0) + k)·dt / 2, or the predictive law's (n·α1 + 4β + k)·dt / 2. Unstable
+    from 1: a point whose bound holds but whose observer diverges (the predictive law's
+    Jury conditions) reports 1."""
+    if s.law == "paper":  # the paper's bound as ecu.stability writes it
+        return stability_ratio(s.gains, s.n, s.dt, s.switches)
+    verdict = s.stability()
+    ratio = verdict.step_bound / STEP_LIMIT
+    return ratio if verdict.stable else max(ratio, 1.0)
 
 
 METRICS: dict[str, MetricDef] = {
@@ -55,6 +63,11 @@ METRICS: dict[str, MetricDef] = {
     "observer_convergence_s": MetricDef(
         "s", "observer convergence, worst carriage",
         lambda m, s: _worst(m.windows[0].observer_convergence) if m.windows else None),
+    "reconvergence_s": MetricDef("s", "back within 0.5 km/h after adhesion recovers",
+                                 lambda m, s: m.reconvergence_s),
+    "max_error_after_recovery_kmh": MetricDef(
+        "km/h", "max |v - v*| from 1 s after adhesion recovers",
+        lambda m, s: m.max_error_after_recovery_kmh),
     "max_abs_dl_m": MetricDef("m", "max |Δl|", lambda m, s: _worst(m.max_abs_dl_m)),
     "dl_within_band": MetricDef("", "every |Δl| within the band",
                                 lambda m, s: m.dl_within_band),
@@ -74,8 +87,9 @@ METRICS: dict[str, MetricDef] = {
     "stopping_distance_m": MetricDef("m", "stopping distance",
                                      lambda m, s: m.stopping_distance_m),
     "stopped": MetricDef("", "stopped", lambda m, s: m.stopped),
-    "stability_ratio": MetricDef("", "(α1(n+a0)+k)·dt / 2", lambda m, s: _ratio(s)),
-    "alpha1": MetricDef("1/s", "α1 used", lambda m, s: s.gains.alpha1),
+    "stability_ratio": MetricDef("", "the law's step bound / 2 (unstable from 1)",
+                                 lambda m, s: _ratio(s)),
+    "alpha1": MetricDef("1/s", "α1 used", lambda m, s: s.active_gains.alpha1),
 }
 
 #: Metrics that are properties of the scenario: known even for a point that did not run.

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ecu.stability import max_stable_alpha1
+from ecu.stability import max_stable_alpha1, stability_ratio
 from hil.harness.errors import RunawayError, describe
 from hil.results.metrics import compute_metrics
 from hil.scenario import Scenario, ScenarioError, load_text
@@ -77,7 +77,7 @@ def point_scenario(sweep: Sweep, point: Point) -> Scenario:
     """The point's scenario, validated by the scenario loader like any file."""
     doc = copy.deepcopy(sweep.base_doc)
     carriages = sweep.carriages
-    for key, value in point.params:
+    for key, value in point_settings(sweep, point):
         if key == CARRIAGES_KEY:
             carriages = value
             continue
@@ -91,9 +91,26 @@ def point_scenario(sweep: Sweep, point: Point) -> Scenario:
     if carriages is not None:
         scenario = scenario.with_carriages(int(carriages))
     if sweep.stable_margin is not None:
+        scenario = _within_margin(sweep, scenario, sweep.stable_margin)
+    return scenario
+
+
+def _within_margin(sweep: Sweep, scenario: Scenario, margin: float) -> Scenario:
+    """[stable_gains]: the paper's gains brought within `margin` of its bound, α1 alone or
+    α1 and k by one factor (`sweep.stable_scale`); gains already within it are kept."""
+    if scenario.law != "paper":
+        raise ScenarioError(scenario.source, "stable_gains", "caps the paper's gains by its "
+                            f"bound; this point runs the {scenario.law} law")
+    if sweep.stable_scale == "alpha1_and_k":
         g = scenario.gains
-        cap = max_stable_alpha1(g, scenario.n, scenario.dt, scenario.switches,
-                                sweep.stable_margin)
+        ratio = stability_ratio(g, scenario.n, scenario.dt, scenario.switches)
+        factor = margin / ratio if ratio > 0 else 1.0
+        if factor < 1.0:
+            scenario = replace(scenario, gains=replace(g, alpha1=g.alpha1 * factor,
+                                                       k=g.k * factor))
+    else:
+        g = scenario.gains
+        cap = max_stable_alpha1(g, scenario.n, scenario.dt, scenario.switches, margin)
         if cap <= 0:
             raise ScenarioError(scenario.source, "stable_gains",
                                 f"k = {g.k:g} alone exceeds the bound at dt = "
@@ -101,6 +118,18 @@ def point_scenario(sweep: Sweep, point: Point) -> Scenario:
         if g.alpha1 > cap:
             scenario = replace(scenario, gains=replace(g, alpha1=cap))
     return scenario
+
+
+def point_settings(sweep: Sweep, point: Point) -> list[tuple[str, Any]]:
+    """Every key the point sets: each axis' value, then the keys paired with it."""
+    axes = {a.key: a for a in sweep.axes}
+    out: list[tuple[str, Any]] = []
+    for key, value in point.params:
+        out.append((key, value))
+        axis = axes.get(key)
+        if axis is not None:
+            out.extend(axis.companions(value))
+    return out
 
 
 def point_bitrate(sweep: Sweep, point: Point) -> int | None:
@@ -156,6 +185,7 @@ def run_point(sweep: Sweep, point: Point) -> dict:
     scenario: Scenario | None = None
     metrics = run = None
     status, reason = OK, ""
+    runaway = None
     try:
         scenario = point_scenario(sweep, point)
         trace, run = _run_trace(sweep, scenario, point)
@@ -167,12 +197,16 @@ def run_point(sweep: Sweep, point: Point) -> dict:
     except RunawayError as exc:
         status, reason = UNSTABLE, str(exc)
         run = _bus_run_of(exc)
+        runaway = float(exc.t)
     except Exception as exc:  # a point's failure is recorded, never fatal to the sweep
         status, reason = FAILED, f"{type(exc).__name__}: {describe(exc)}"
         run = _bus_run_of(exc)
-    return {"id": point.id, "index": point.index, "sample": point.sample,
-            "params": [[k, v] for k, v in point.params], "status": status, "reason": reason,
-            "metrics": extract(sweep.metrics, metrics, scenario, run)}
+    record = {"id": point.id, "index": point.index, "sample": point.sample,
+              "params": [[k, v] for k, v in point.params], "status": status,
+              "reason": reason, "metrics": extract(sweep.metrics, metrics, scenario, run)}
+    if status == UNSTABLE:
+        record["runaway_s"] = runaway  # when it ran away (the reason says it in words)
+    return record
 
 
 def _bus_run_of(exc: BaseException):

@@ -78,8 +78,9 @@ def run_sweep(sweep: Sweep, out: Path, *, workers: int | None = None,
         stream, backend = run_pool(sweep, todo, workers), f"local pool of {workers}"
     bar = SweepProgress(sweep.name, len(points), len(done), counts, enabled=progress)
     if progress is not False:
+        where = f" on {backend}" if todo else ""
         print(f"sweep {sweep.name}: {len(points)} points, {len(done)} already done, "
-              f"{len(todo)} to run on {backend}", file=sys.stderr)
+              f"{len(todo)} to run{where}", file=sys.stderr)
     try:
         for record in stream:
             log.append(record)

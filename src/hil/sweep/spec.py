@@ -36,6 +36,8 @@ CARRIAGES_KEY = "train.carriages"  # applied with Scenario.with_carriages (lists
 BITRATE_KEY = "bus.bitrate"
 #: Keys a sweep sets without the scenario loader
 SWEEP_KEYS = (CARRIAGES_KEY, BITRATE_KEY)
+#: How [stable_gains] brings a point within its margin of the bound
+STABLE_SCALES = ("alpha1", "alpha1_and_k")
 DISTRIBUTIONS = {"uniform": ("low", "high"), "normal": ("mean", "std"),
                  "lognormal": ("mean", "sigma")}
 
@@ -60,10 +62,25 @@ class Axis:
     values: tuple[Any, ...] = ()  # grid axes
     scale: str = "linear"  # linear | log | list (how figures space it)
     distribution: tuple[str, float, float] | None = None  # random axes: (name, p1, p2)
+    # `with = {key = [...]}`: keys that move with this one, a value for each of its values
+    # (a brake's delay and the ED's lag together; dt and the wheel sub-steps)
+    paired: tuple[tuple[str, tuple[Any, ...]], ...] = ()
 
     @property
     def random(self) -> bool:
         return self.distribution is not None
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """The axis' key and the keys paired with it."""
+        return (self.key, *(k for k, _ in self.paired))
+
+    def companions(self, value: Any) -> tuple[tuple[str, Any], ...]:
+        """The paired keys' values at this axis value (none for an axis without `with`)."""
+        if not self.paired:
+            return ()
+        i = self.values.index(value)
+        return tuple((k, vs[i]) for k, vs in self.paired)
 
 
 @dataclass(frozen=True)
@@ -106,6 +123,9 @@ class Sweep:
     samples: int = 0  # Monte Carlo samples per grid point (0: no Monte Carlo)
     seed: int = 0
     stable_margin: float | None = None  # [stable_gains]: α1 capped to margin · the bound
+    # [stable_gains] scale: "alpha1" lowers α1 alone; "alpha1_and_k" scales both by one
+    # factor (the law's speed ratio between consensus and tracking kept)
+    stable_scale: str = "alpha1"
     carriages: int | None = None  # train.carriages from [set], applied like an axis value
     bitrate: int | None = None  # bus.bitrate from [set], applied like an axis value
 
@@ -125,11 +145,14 @@ class Sweep:
         """A hash of everything that decides the results (a run directory holds one sweep)."""
         blob = json.dumps({
             "base": self.base_doc, "axes": [[a.key, list(a.values), a.distribution]
+                                            + ([[k, list(v)] for k, v in a.paired]
+                                               if a.paired else [])
                                             for a in self.axes],
             "metrics": list(self.metrics), "harness": self.harness.__dict__,
             "samples": self.samples, "seed": self.seed, "stable": self.stable_margin,
             "carriages": self.carriages, **({"bitrate": self.bitrate}
                                             if self.bitrate is not None else {}),
+            **({"stable_scale": self.stable_scale} if self.stable_scale != "alpha1" else {}),
         }, sort_keys=True, default=repr)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -388,9 +411,18 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
 
     stable = _Table(source, top.get("stable_gains", dict, {}), "stable_gains.")
     margin = stable.get("margin", float, None) if stable.table else None
-    stable.finish(("margin",))
+    stable_scale = stable.get("scale", str, "alpha1")
+    stable.finish(("margin", "scale"))
     if margin is not None and not 0.0 < margin <= 1.0:
         raise stable.fail("margin", f"must lie in (0, 1], got {margin:g}")
+    if stable.table and margin is None:
+        raise stable.fail("margin", "missing: [stable_gains] needs the margin to hold")
+    if margin is not None and base.law != "paper":
+        raise stable.fail("margin", "caps the paper's gains by its discrete-time bound; the "
+                                    f"base {base_name} runs the {base.law} law")
+    if stable_scale not in STABLE_SCALES:
+        raise stable.fail("scale", f"expected one of {', '.join(map(repr, STABLE_SCALES))}, "
+                                   f"got {stable_scale!r}" + suggest(stable_scale, STABLE_SCALES))
 
     raw_axes = top.get("axis", list, [])
     if not all(isinstance(a, dict) for a in raw_axes):
@@ -400,22 +432,24 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
     axes = []
     for i, raw in enumerate(raw_axes):
         axes.append(_axis(_Table(source, raw, f"axis[{i}]."), base_doc, base_keys))
-    seen: set[str] = set()
+    seen: dict[str, str] = {}  # key -> where it is swept
     for i, a in enumerate(axes):
-        if a.key in seen:
-            raise SweepError(source, f"axis[{i}].key", f"'{a.key}' is swept twice")
-        if ((a.key == CARRIAGES_KEY and carriages is not None)
-                or (a.key == BITRATE_KEY and bitrate is not None)):
-            raise SweepError(source, f"axis[{i}].key", f"'{a.key}' is also in [set]")
+        for j, key in enumerate(a.keys):
+            where = f"axis[{i}].key" if j == 0 else f"axis[{i}].with.{key}"
+            if key in fixed.table:  # the axis would silently override [set]
+                raise SweepError(source, where, f"'{key}' is also in [set]: set it or "
+                                                "sweep it, not both")
+            if key in seen:
+                raise SweepError(source, where, f"'{key}' is swept twice (also at "
+                                                f"{seen[key]})")
+            seen[key] = where
         if a.key == BITRATE_KEY:
             axis_table = _Table(source, raw_axes[i], f"axis[{i}].")
             if a.random:
                 raise axis_table.fail("random", f"{a.key} takes whole bit rates: use values "
                                                 "or linear with a step")
-            where = {"list": "values"}.get(a.scale, a.scale)
-            axes[i] = replace(a, values=tuple(_bitrate(axis_table, where, v, harness)
+            axes[i] = replace(a, values=tuple(_bitrate(axis_table, _values_key(a), v, harness)
                                               for v in a.values))
-        seen.add(a.key)
     if any(a.random for a in axes) and samples < 1:
         raise SweepError(source, "monte_carlo.samples",
                          "a random axis needs [monte_carlo] samples = N (and a seed)")
@@ -424,7 +458,8 @@ def load_sweep_text(text: str, source: str = "<string>", folder: Path | None = N
     top.finish(TOP_KEYS)
     return Sweep(name=name, description=description, source=source, base_name=base_name,
                  base_doc=base_doc, axes=tuple(axes), metrics=tuple(metrics), harness=harness,
-                 samples=samples, seed=seed, stable_margin=margin, carriages=carriages,
+                 samples=samples, seed=seed, stable_margin=margin,
+                 stable_scale=stable_scale, carriages=carriages,
                  bitrate=bitrate)
 
 
@@ -551,7 +586,9 @@ def _axis(t: _Table, doc: dict, keys: list[str]) -> Axis:
     else:
         axis = Axis(key, (), "linear", _distribution(
             _Table(t.source, t.get("random", dict), f"{t.prefix}random.")))
-    t.finish(("key", "values", "linear", "log", "random"))
+    paired = _paired(t, axis, doc, keys) if "with" in t.table else ()
+    t.finish(("key", "values", "linear", "log", "random", "with"))
+    axis = replace(axis, paired=paired)
     if key == CARRIAGES_KEY:
         for v in axis.values:
             _carriages(t, "values", v)
@@ -563,6 +600,46 @@ def _axis(t: _Table, doc: dict, keys: list[str]) -> Axis:
     probe = axis.values[0] if axis.values else _mean(axis)
     _probe(t.source, f"{t.prefix}key", doc, keys, key, probe)
     return axis
+
+
+def _values_key(axis: Axis) -> str:
+    """The sweep-file key an axis' values came from (values, linear or log)."""
+    return {"list": "values"}.get(axis.scale, axis.scale)
+
+
+def _paired(t: _Table, axis: Axis, doc: dict, keys: list[str]
+            ) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+    """`with = { key = [one value per axis value], ... }`, each key probed like an axis'."""
+    table = _Table(t.source, _flatten(t.get("with", dict)), f"{t.prefix}with.")
+    if axis.random:
+        raise t.fail("with", "a random axis draws its values: nothing can be paired with "
+                             "them (pair keys with a values, linear or log axis)")
+    if not table.table:
+        raise t.fail("with", "empty: name at least one key to pair with the axis")
+    where = _values_key(axis)
+    if len(set(axis.values)) != len(axis.values):
+        raise t.fail(where, "a value repeats: each value of an axis with `with` must "
+                            "name one set of paired values")
+    if any(isinstance(v, float) and not math.isfinite(v) for v in axis.values):
+        raise t.fail(where, "a value is not finite: an axis with `with` finds its paired "
+                            "values by its own")
+    out = []
+    for key in list(table.table):
+        values = table.get(key, list)
+        try:
+            parse_key(key)
+        except ValueError as exc:
+            raise table.fail(key, str(exc)) from exc
+        if key in SWEEP_KEYS:
+            raise table.fail(key, f"'{key}' can be an axis, not a paired key")
+        if len(values) != len(axis.values):
+            raise table.fail(key, f"{len(values)} value(s) for the {len(axis.values)} "
+                                  f"values of axis {axis.key!r}: give one for each")
+        if not all(isinstance(v, (int, float, str, bool)) for v in values):
+            raise table.fail(key, "expected a list of numbers, strings or booleans")
+        _probe(t.source, f"{table.prefix}{key}", doc, keys, key, values[0])
+        out.append((key, tuple(values)))
+    return tuple(out)
 
 
 def _range(t: _Table, kind: str) -> tuple[Any, ...]:

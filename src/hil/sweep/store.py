@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 from typing import IO, Any
 
-from hil.sweep.points import Point
+from hil.sweep.points import Point, point_settings
 from hil.sweep.spec import Sweep, SweepError
 
 LOG = "points.jsonl"
@@ -36,9 +36,11 @@ class PointLog:
     def __init__(self, out: Path, sweep: Sweep, *, restart: bool = False) -> None:
         self.out, self.path = out, out / LOG
         out.mkdir(parents=True, exist_ok=True)
+        paired = {a.key: list(a.keys[1:]) for a in sweep.axes if a.paired}
         manifest = {"name": sweep.name, "source": sweep.source,
                     "fingerprint": sweep.fingerprint(),
-                    "axes": [a.key for a in sweep.axes], "metrics": list(sweep.metrics)}
+                    "axes": [a.key for a in sweep.axes], "metrics": list(sweep.metrics),
+                    **({"paired": paired} if paired else {})}
         old = out / MANIFEST
         if restart:
             self.path.unlink(missing_ok=True)
@@ -102,17 +104,20 @@ def rows(sweep: Sweep, points: list[Point], records: dict[str, dict]) -> list[di
         row: dict[str, Any] = {"point": p.index}
         if sweep.monte_carlo:
             row["sample"] = p.sample
-        row.update(dict(p.params))
+        row.update(dict(point_settings(sweep, p)))
         row.update({m: record["metrics"].get(m) for m in sweep.metrics})
         row["status"] = record["status"]
         row["reason"] = record["reason"]
+        if "runaway_s" in record:  # for the figures; the reason has it in the CSV
+            row["runaway_s"] = record["runaway_s"]
         out.append(row)
     return out
 
 
 def columns(sweep: Sweep) -> list[str]:
-    return (["point"] + (["sample"] if sweep.monte_carlo else []) + [a.key for a in sweep.axes]
-            + list(sweep.metrics) + ["status", "reason"])
+    return (["point"] + (["sample"] if sweep.monte_carlo else [])
+            + [k for a in sweep.axes for k in a.keys] + list(sweep.metrics)
+            + ["status", "reason"])
 
 
 def _cell(value: Any) -> str:
