@@ -11,34 +11,40 @@ Side by side: case{1,2,3}-metro (the paper's law, forced past its refusal) and
 case{1,2,3}-metro-predictive, each on the ideal bus (simcan, no bit rate) and on the timed
 bus (simcan at 500 kbit/s, no ECU_Diag: the frame set that fits a 10 ms cycle).
 
-Frontier: case2-metro from a steady start (every carriage on v* at t = 0, so that the
-adhesion loss is the only event) over the friction brake's dead time T_d and the CAN cycle
-dt, reference harness. Per point: the band held (max |Δl| over the run) and the tracking
-held (max |v - v*| from 1 s after adhesion recovers to the end). Laws: the paper's with
-Table 2's gains, the paper's retuned to half its discrete-time bound at each dt (α1 and k
-scaled down together), and the predictive law.
+Frontier: the built-in sweeps `hil sweep law-frontier-paper`, `law-frontier-paper-retuned`
+and `law-frontier-predictive` (src/hil/sweep/builtin/): case2-metro from a steady start
+(every carriage on v* at t = 0, so that the adhesion loss is the only event) over the
+friction brake's dead time T_d (as its EN 14531 delay t_a = T_d + 0.125 s, the ED's lag
+with it) and the CAN cycle dt, reference harness. Per point: the band held (max |Δl| over
+the run) and the tracking held (max |v - v*| from 1 s after adhesion recovers to the end).
+Laws: the paper's with Table 2's gains, the paper's retuned to half its discrete-time
+bound at each dt (α1 and k scaled down together), and the predictive law. This script
+draws the three side by side and adds the mismatch row (the ECU keeps the preset's brake
+model), which is not a scenario key.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ecu.laws import BrakeLaw, TrainView, build
-from ecu.stability import max_stable_dt
 from hil.harness.errors import RunawayError, RunFailed
 from hil.harness.reference import run_reference
 from hil.harness.timed import TimedBusOptions, run_timed
-from hil.results.metrics import max_jerk
+from hil.results.metrics import compute_metrics, max_jerk
 from hil.results.trace import Trace
 from hil.scenario import Scenario, load_scenario
-from plant.actuators import FrictionBrake
+from hil.sweep import load_sweep, run_sweep
+from hil.sweep.points import plan, point_scenario
 
 OUT = Path(__file__).resolve().parent
 KMH = 3.6
@@ -48,7 +54,6 @@ CASES = ("case1", "case2", "case3")
 # dt = 2-5 ms (the plant's, whatever the law; measured 35 cm at 2 ms)
 LAG_AXIS = (0.025, 0.05, 0.1, 0.175, 0.3, 0.5)
 DT_AXIS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.04)  # s, CAN cycle
-ED_LAG_PER_TD = 0.05 / 0.175  # the ED's time constant scales with T_d (0.05 s at 0.175 s)
 
 
 # -- what a run says -----------------------------------------------------------------------
@@ -72,15 +77,10 @@ def summarise(s: Scenario, trace: Trace, error: str | None) -> dict[str, Any]:
     settled = complete and (bad.size == 0 or bad[-1] + 1 < len(t))
     settle = (float(t[bad[-1] + 1]) if bad.size else 0.0) if settled else None
     after = (t >= settle) & ~low if settle is not None else np.zeros(len(t), bool)
-    recovered = [e.start + e.duration for e in s.params.adhesion_events]
-    reconv = None
-    if recovered and complete:
-        r0 = max(recovered)
-        sel = t >= r0 - 1e-9
-        okr = np.all(err[sel] < 0.5, axis=1)
-        badr = np.flatnonzero(~okr)
-        if okr[-1]:
-            reconv = float(t[sel][badr[-1] + 1] - r0) if badr.size else 0.0
+    # reconvergence as metrics.json has it (hil.results.metrics); a stopped run has none
+    reconv = compute_metrics(trace, scenario=s.name, harness="", dt=dt, events=s.events,
+                             band=(s.gains.theta1, s.gains.theta2),
+                             decel=s.curve.decel).reconvergence_s if complete else None
     m = np.asarray(s.params.masses)
     dist = float(tr.x[-1, 0] - tr.x[0, 0])
     v_end = float(tr.v[-1, 0])
@@ -147,55 +147,66 @@ class NominalModel(Scenario):
         return build(self.law, view, self.active_gains, self.switches)
 
 
-def frontier_scenario(law: str, dead_time: float, dt: float) -> Scenario:
-    """case2-metro from a steady start with dead time T_d and cycle dt, the given law."""
-    base = load_scenario("case2-metro-predictive" if law == "predictive" else "case2-metro")
-    p = base.params
-    assert p.brakes is not None and p.brakes.actuators is not None
-    acts = []
-    for a in p.brakes.actuators:
-        f = a.friction
-        friction = FrictionBrake.from_en14531(
-            dead_time + 0.1 * f.rise_time, 0.8 * f.rise_time, service_decel=f.service_decel,
-            emergency_decel=f.emergency_decel, release_time=f.release_time,
-            dump_time=f.dump_time, reapply_fraction=f.reapply_fraction)
-        electric = (None if a.electric is None else
-                    replace(a.electric, time_constant=max(ED_LAG_PER_TD * dead_time, 1e-3)))
-        acts.append(replace(a, friction=friction, electric=electric))
-    brakes = replace(p.brakes, actuators=tuple(acts), substeps=max(round(dt / 0.001), 1))
-    return replace(base, params=replace(p, brakes=brakes), dt=dt,
-                   v0=(base.curve.v0,) * base.n, name=f"frontier-{law}")
+FRONTIER_STUDIES = {"paper": "law-frontier-paper", "paper-retuned": "law-frontier-paper-retuned",
+                    "predictive": "law-frontier-predictive"}
+T_A_MINUS_T_D = 0.125  # s, 0.1 T_r of the preset's build-up (t_ab = 1 s, T_r = 1.25 s)
 
 
-def frontier_point(job: tuple[str, float, float]) -> dict[str, Any]:
-    law, dead_time, dt = job
-    s = frontier_scenario("paper" if law.startswith("paper") else "predictive", dead_time, dt)
-    if law == "paper-retuned":  # α1 and k scaled down together to half the bound
-        g = s.gains
-        scale = min(1.0, 0.5 * max_stable_dt(g, s.n) / dt)
-        s = replace(s, gains=replace(g, alpha1=g.alpha1 * scale, k=g.k * scale))
-    if law == "predictive-nominal":
-        nominal = load_scenario("case2-metro-predictive").params.brakes
-        assert nominal is not None and nominal.actuators is not None
-        s = NominalModel(**{f: getattr(s, f) for f in Scenario.__dataclass_fields__},
-                         nominal=nominal.actuators)
-    verdict = s.stability()
-    rec: dict[str, Any] = {"law": law, "dead_time": dead_time, "dt": dt,
-                           "stable_bound": verdict.stable}
+def _dead_time(t_a: float) -> float:
+    return round(t_a - T_A_MINUS_T_D, 6)
+
+
+def frontier_from_sweeps(workers: int) -> list[dict[str, Any]]:
+    """The three laws' frontiers, each run by `hil sweep`'s runner, as the figure's records."""
+    records = []
+    for law, study in FRONTIER_STUDIES.items():
+        sweep = load_sweep(study)
+        with tempfile.TemporaryDirectory() as tmp:
+            run_sweep(sweep, Path(tmp), workers=workers, figures=False)
+            with open(Path(tmp) / "results.csv", newline="") as fh:
+                table = list(csv.DictReader(fh))
+        failed = [row for row in table if row["status"] == "failed"]
+        if failed:  # a point that did not run is not a runaway: stop, naming it
+            raise SystemExit(f"{study}: point {failed[0]['point']} failed: "
+                             f"{failed[0]['reason']}")
+        for row in table:
+            rec: dict[str, Any] = {"law": law,
+                                   "dead_time": _dead_time(float(row["actuator.friction.t_a"])),
+                                   "dt": float(row["run.dt"]),
+                                   "stable_bound": float(row["stability_ratio"]) < 1.0,
+                                   "status": "ok" if row["status"] == "ok" else "runaway"}
+            if row["status"] == "ok":
+                rec["band_cm"] = float(row["max_abs_dl_m"]) * 100
+                rec["track_kmh"] = float(row["max_error_after_recovery_kmh"])
+            else:
+                rec["reason"] = row["reason"]
+            records.append(rec)
+    return records
+
+
+def nominal_point(dead_time: float) -> dict[str, Any]:
+    """The mismatch row at dt = 10 ms: law-frontier-predictive's point, with ECUs that keep
+    the preset's brake model (not a scenario key, so not a sweep)."""
+    sweep = load_sweep(FRONTIER_STUDIES["predictive"])
+    point = next(p for p in plan(sweep) if dict(p.params)["run.dt"] == 0.01
+                 and _dead_time(dict(p.params)["actuator.friction.t_a"]) == dead_time)
+    s = point_scenario(sweep, point)
+    nominal = load_scenario("case2-metro-predictive").params.brakes
+    assert nominal is not None and nominal.actuators is not None
+    s = NominalModel(**{f: getattr(s, f) for f in Scenario.__dataclass_fields__},
+                     nominal=nominal.actuators)
+    rec: dict[str, Any] = {"law": "predictive-nominal", "dead_time": dead_time, "dt": 0.01,
+                           "stable_bound": s.stability().stable}
     try:
-        trace = run_reference(s).view()
-        status = "ok"
+        trace = run_reference(s)
     except RunawayError as exc:
-        trace, status = exc.trace.view() if exc.trace is not None else None, "runaway"
-        rec["reason"] = str(exc)
-    rec["status"] = status
-    if trace is not None and status == "ok":
-        t = trace.t
-        err = np.abs(trace.v - trace.v_ref[:, None]) * KMH
-        r0 = max(e.start + e.duration for e in s.params.adhesion_events)
-        rec["band_cm"] = float(np.abs(trace.dl).max() * 100)
-        rec["track_kmh"] = float(err[t >= r0 + 1.0].max())
-    return rec
+        return {**rec, "status": "runaway", "reason": str(exc)}
+    m = compute_metrics(trace, scenario=s.name, harness="reference", dt=s.dt,
+                        events=s.events, band=(s.gains.theta1, s.gains.theta2),
+                        decel=s.curve.decel)
+    assert m.max_abs_dl_m is not None and m.max_error_after_recovery_kmh is not None
+    return {**rec, "status": "ok", "band_cm": max(v for v in m.max_abs_dl_m if v is not None)
+            * 100, "track_kmh": m.max_error_after_recovery_kmh}
 
 
 # -- figures ------------------------------------------------------------------------------
@@ -297,25 +308,27 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--table", action="store_true", help="side by side only")
+    parser.add_argument("--frontier", action="store_true", help="the frontier only")
     args = parser.parse_args()
     results_path = OUT / "law-results.json"
     results: dict[str, Any] = (json.loads(results_path.read_text())
                                if results_path.exists() else {})
     jobs = [(f"{c}-{law}", bus) for c in CASES for law in ("metro", "metro-predictive")
             for bus in ("ideal", "timed")]
-    with ProcessPoolExecutor(args.workers) as pool:
-        side = list(pool.map(side_run, jobs))
+    if not args.frontier:
+        with ProcessPoolExecutor(args.workers) as pool:
+            side = list(pool.map(side_run, jobs))
         results["side_by_side"] = {f"{case} {bus}": out for case, bus, out, _ in side}
         side_figure({(case, bus): ser for case, bus, _, ser in side},
                     OUT / "law-metro-cases.png")
-        if not args.table:
-            grid = [(law, lag, dt) for law in ("paper", "paper-retuned", "predictive")
-                    for lag in LAG_AXIS for dt in DT_AXIS]
-            grid += [("predictive-nominal", lag, 0.01) for lag in LAG_AXIS]
-            results["frontier"] = list(pool.map(frontier_point, grid))
-            frontier_figure(results["frontier"], OUT / "law-frontier.png")
+    if not args.table:
+        frontier = frontier_from_sweeps(args.workers)
+        with ProcessPoolExecutor(args.workers) as pool:
+            frontier += list(pool.map(nominal_point, LAG_AXIS))
+        results["frontier"] = frontier
+        frontier_figure(frontier, OUT / "law-frontier.png")
     results_path.write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
-    for key, out in results["side_by_side"].items():
+    for key, out in results.get("side_by_side", {}).items():
         print(key, {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()})
 
 
