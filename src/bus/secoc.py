@@ -61,11 +61,25 @@ def sender_of(frame_id: int) -> str:
 class KeyRing:
     """One AES-128 key per sending node (PLANT, ECU1..ECUn)."""
 
-    def __init__(self, keys: Mapping[str, bytes]) -> None:
+    def __init__(self, keys: Mapping[str, bytes], source: str | None = None) -> None:
+        where = f"key file {source}: " if source else ""
         for node, key in keys.items():
             if len(key) != 16:
-                raise KeyFileError(f"key of {node}: AES-128 needs 16 bytes, got {len(key)}")
+                raise KeyFileError(f"{where}key of {node}: AES-128 needs 16 bytes, "
+                                   f"got {len(key)}")
         self.keys = dict(keys)
+        self.source = source
+
+    def check_train(self, n: int) -> KeyRing:
+        """These keys, checked to hold every sending node of a train of n carriages
+        (every node verifies every sender's frames, so one missing key is a failed run)."""
+        nodes = [layout.PLANT_NODE, *(layout.ecu_node(k) for k in range(1, n + 1))]
+        missing = [node for node in nodes if node not in self.keys]
+        if missing:
+            where = f"key file {self.source}" if self.source else "the keys"
+            raise KeyFileError(f"{where}: no key for {', '.join(missing)} (a train of {n} "
+                               f"carriages needs one for each of {nodes[0]}, ECU1..ECU{n})")
+        return self
 
     @classmethod
     def generate(cls, nodes: Iterable[str]) -> KeyRing:
@@ -95,7 +109,7 @@ class KeyRing:
                 keys[str(node)] = bytes.fromhex(str(text))
             except ValueError:
                 raise KeyFileError(f"key file {source}: keys.{node} is not hex") from None
-        return cls(keys)
+        return cls(keys, source)
 
     def dumps(self) -> str:
         """The key file text of these keys."""

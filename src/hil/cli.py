@@ -95,6 +95,13 @@ def main(argv: list[str] | None = None) -> int:
         os._exit(130)
     import logging
 
+    from hil.harness.errors import raise_terminated
+
+    # SIGTERM stops a command as Ctrl-C does (exit 130, the run directory written), unless
+    # whoever called main() has a handler of its own
+    terminate = signal.getsignal(signal.SIGTERM)
+    if terminate is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, raise_terminated)
     quiet = getattr(args, "quiet", False)
     if quiet:  # the nodes' warnings (a frame dropped as undecodable, once per ID) are
         logging.disable(logging.WARNING)  # notes too; errors still print
@@ -117,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
               "for the traceback, and please report it)", file=sys.stderr)
         return 1
     finally:
+        if terminate is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         if quiet:  # for a caller that runs main() in its own process
             logging.disable(logging.NOTSET)
 

@@ -91,7 +91,10 @@ def test_run_metrics_match_the_reference_within_quantisation(case2_runs):
         assert (base / "bus" / png).stat().st_size > 10_000
 
 
-def test_ctrl_c_keeps_the_capture_and_the_trace_so_far(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_keeps_the_capture_and_the_trace_so_far(tmp_path, signum):
+    """Ctrl-C, and SIGTERM (a job scheduler's stop) the same way: exit 130, the capture
+    closed on a whole line, the trace and the metrics so far written."""
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     # Ctrl-C as a terminal sends it: a test run started in the background of a script
@@ -105,14 +108,17 @@ def test_ctrl_c_keeps_the_capture_and_the_trace_so_far(tmp_path):
     while time.monotonic() < deadline and (not capture.exists()
                                            or capture.stat().st_size < 200_000):
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr
+    assert capture.read_bytes().endswith(b"\n")
     frames = list(can.LogReader(capture))
     assert len(frames) > 1000
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["extra"]["error"].startswith("interrupted")
+    if signum == signal.SIGTERM:
+        assert "SIGTERM" in metrics["extra"]["error"]
     rows = (out / "trace.csv").read_text().count("\n") - 1
     assert 0 < rows < 25000
 

@@ -154,6 +154,23 @@ def test_fd_frames_are_fd_on_the_wire_and_in_the_capture(tmp_path: Path) -> None
     assert any("CAN FD frames" in note for note in result.report.robustness.notes)
 
 
+def test_bit_faults_on_a_bus_without_bit_time_are_refused_before_the_run(
+        tmp_path: Path) -> None:
+    """bit_errors / bus_off on the ideal default: exit 2 naming the entry, no run dir."""
+    case = tmp_path / "bits.toml"
+    builtin = Path(load_scenario.__code__.co_filename).parent / "builtin" / "case2.toml"
+    case.write_text(builtin.read_text(encoding="utf-8")
+                    + '\n[[fault]]\nkind = "bit_errors"\ntarget = "ECU5"\nstart = 0.05\n')
+    for args, where in (((str(case),), "bits.toml: fault[0].kind"),
+                        (("case2", "--fault", "bus_off:ECU3,start=0.05"),
+                         "--fault bus_off:ECU3")):
+        out = tmp_path / "run"
+        res = hil("run", *args, "--end", "0.1", "--out", str(out))
+        assert res.returncode == 2, res.stderr
+        assert where in res.stderr and "needs a bus with bit time" in res.stderr
+        assert "Traceback" not in res.stderr and not out.exists()
+
+
 def test_fd_frames_need_a_data_bit_rate() -> None:
     with pytest.raises(ValueError, match="data_bitrate"):
         TimedBusOptions.from_spec({"bitrate": 500_000, "frames": "fd"})

@@ -83,6 +83,12 @@ def test_key_files_round_trip_and_bad_ones_are_named(tmp_path: Path) -> None:
             KeyRing.load(path)
     with pytest.raises(KeyFileError, match="cannot read"):
         KeyRing.load(tmp_path / "missing.toml")
+    # a file short of a sender's key is refused before a run, naming the file and nodes
+    path.write_text('[keys]\nPLANT = "00112233445566778899aabbccddeeff"\n')
+    assert KeyRing.load(path).check_train(0).keys.keys() == {"PLANT"}
+    with pytest.raises(KeyFileError, match=r"keys\.toml: no key for ECU1, ECU2 \("):
+        KeyRing.load(path).check_train(2)
+    assert KeyRing.for_train(3).check_train(3).keys.keys() == {"PLANT", "ECU1", "ECU2", "ECU3"}
 
 
 def test_the_secured_dbc_decodes_a_secured_frame(pair: tuple[SecOc, SecOc]) -> None:

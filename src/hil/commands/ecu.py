@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
                              f"{getattr(args, name):g}")
     bus = bus_of(args, f"hil ecu {args.k}", joinable=True)
     mode = Mode.REALTIME if args.mode == "realtime" else Mode.LOCKSTEP
-    keys = KeyRing.load(args.keys) if args.keys else None
+    keys = KeyRing.load(args.keys).check_train(scenario.n) if args.keys else None
     code = ecu_process(args.k, scenario, bus.spec, mode=mode, idle_timeout=args.idle_timeout,
                        startup_timeout=args.startup_timeout,
                        use_async=None if args.driver == "auto" else args.driver == "asyncio",

@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     # the scenario's faults: the plant's here, each ECU's in its `hil ecu` process
     check_process_faults(scenario, set(), bus.spec.interface)
     out = Path(args.out) if args.out else default_out(scenario, f"plant-{args.mode}")
-    keys = KeyRing.load(args.keys) if args.keys else None
+    keys = KeyRing.load(args.keys).check_train(scenario.n) if args.keys else None
     clear_run_dir(out)
     open_bus(bus.spec).shutdown()  # a bus that does not open: say so here, on stderr
     code, metrics, report = plant_process(

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from bus.capture import SUPPORTED_SUFFIXES
-from bus.factory import DEFAULT_SPEC, TIMED_SPEC, ChosenBus
+from bus.factory import DEFAULT_SPEC, TIMED_SPEC, BusSpec, ChosenBus
 from bus.layout import DEFAULT_BITRATE, Mode
 from bus.secoc import KeyRing
 from hil.commands.common import (
@@ -50,7 +50,7 @@ from hil.results.jsonio import strict_loads
 from hil.results.metrics import Metrics
 from hil.results.rundir import clear_run_dir, format_table
 from hil.scenario import Scenario
-from hil.scenario.faults import KINDS
+from hil.scenario.faults import KINDS, TIMED_KINDS
 from hil.scenario.loader import fault_from_option
 
 SIMCAN_HELP = ("simcan (embedded, CAN in virtual time; ideal without a bit rate, -b 500000 "
@@ -122,7 +122,7 @@ def add_auth_args(p: argparse.ArgumentParser) -> None:
 def keys_from_args(args: argparse.Namespace, n: int) -> KeyRing | None:
     """The run's SecOC keys: --keys FILE, generated for --auth, or None."""
     if getattr(args, "keys", None):
-        return KeyRing.load(args.keys)
+        return KeyRing.load(args.keys).check_train(n)
     return KeyRing.for_train(n) if getattr(args, "auth", False) else None
 
 
@@ -199,6 +199,19 @@ def check_process_faults(scenario: Scenario, foreign: set[int], interface: str) 
                              "it between the buses, e.g. with can-utils' cangw")
 
 
+def check_bit_time_faults(scenario: Scenario, from_options: int, spec: BusSpec,
+                          bit_time: bool) -> None:
+    """bit_errors and bus_off act on bits: refused before the run directory on a bus
+    without bit time, naming the [[fault]] entry (or the --fault option) that asks."""
+    own = len(scenario.faults) - from_options
+    for i, fault in enumerate(scenario.faults):
+        if fault.kind in TIMED_KINDS and not bit_time:
+            where = (f"--fault {fault.kind}:{fault.target}" if i >= own
+                     else f"{scenario.source}: fault[{i}].kind")
+            raise UsageError(f"{where}: {fault.kind} needs a bus with bit time (--bus "
+                             f"simcan,bitrate=...); bus {spec} has none, so no bit errors")
+
+
 def default_bus(args: argparse.Namespace) -> str:
     """simcan (virtual time) unless the run is paced by the wall clock."""
     return DEFAULT_SPEC if args.mode == "realtime" else TIMED_SPEC
@@ -264,6 +277,8 @@ def run(args: argparse.Namespace) -> int:
                          "hil ecu K ... --keys FILE there)")
     if not embedded:
         check_process_faults(scenario, set(args.external_ecu) | set(c_ecus), spec.interface)
+    check_bit_time_faults(scenario, len(getattr(args, "fault", []) or []), spec,
+                          timed and (options is None or bool(options.bitrate)))
     keys = keys_from_args(args, scenario.n)  # a bad key file fails before the run directory
     clear_run_dir(out)
     if embedded:

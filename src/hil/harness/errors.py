@@ -6,6 +6,7 @@ result and its cause, and its exit code comes from the cause, not from a message
 
 from __future__ import annotations
 
+import signal
 from typing import TYPE_CHECKING
 
 from bus.errors import RailbrakeError
@@ -23,6 +24,20 @@ class RunInterrupted(RunError):
     """Ctrl-C or SIGTERM stopped the run; the capture and the trace so far are kept."""
 
     exit_code = 130
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is (`hil` installs the handler): the run stops, keeps
+    its capture and writes what it recorded, and the command exits 130."""
+
+    def __init__(self, signum: int = signal.SIGTERM) -> None:
+        super().__init__(signal.Signals(signum).name)
+
+
+def raise_terminated(signum: int, frame: object) -> None:
+    """The SIGTERM handler `hil` installs while a command runs."""
+    del frame
+    raise Terminated(signum)
 
 
 class RunawayError(RunError):
@@ -52,6 +67,8 @@ class RunFailed(RunError):
 
 def describe(cause: BaseException) -> str:
     """The one-line reason a run reports for `cause`."""
+    if isinstance(cause, Terminated):
+        return f"interrupted ({cause})"
     if isinstance(cause, KeyboardInterrupt):
         return "interrupted (Ctrl-C)"
     return str(cause) or type(cause).__name__
