@@ -110,6 +110,29 @@ def test_no_injected_command_goes_beyond_the_actuator_limit() -> None:
     assert run.faults is not None and run.faults.implausible_commands["ECU3"] >= 10
 
 
+def test_a_valid_babble_passes_the_crc_and_a_random_one_does_not() -> None:
+    """valid=true babbles in the ID's own layout (right CRC, running counter): receivers
+    see sequence and Cycle errors, never a wrong CRC; random payloads are all WRONGCRC."""
+    seen = {}
+    for valid in (True, False):
+        scenario, babble = faults("babble:ECU_State_3,start=0.1,duration=0.01,rate=5000,"
+                                  f"valid={'true' if valid else 'false'}")
+        run = run_timed(scenario, None, faults=babble, diagnostics=False)
+        assert run.faults is not None and run.faults.injected[0]["affected"] == 50
+        seen[valid] = run.faults.receivers["ECU2"]["0x142"]
+    assert "WRONGCRC" not in seen[True] and seen[True].get("out_of_sequence", 0) > 0
+    assert seen[False]["WRONGCRC"] == 50
+
+
+def test_a_forged_run_state_is_sent_as_often_as_its_count_says() -> None:
+    scenario, forged = faults("masquerade:PLANT_Control,start=0.1,count=2")
+    run = run_timed(scenario, None, faults=forged, diagnostics=False)
+    assert run.faults is not None and run.faults.injected[0]["affected"] == 2
+    scenario, forged = faults("masquerade:PLANT_Control,start=0.1")
+    run = run_timed(scenario, None, faults=forged, diagnostics=False)
+    assert run.faults is not None and run.faults.injected[0]["affected"] == 1
+
+
 def test_hil_run_writes_the_faults_it_saw_and_the_verdict(tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "hil", "run", "case2", "--end", "0.15",
                           "--no-figures", "--out", str(tmp_path), "--fault",

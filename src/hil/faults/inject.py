@@ -489,8 +489,8 @@ class FaultInjector:
         a.affected += 1
         self._send_attacker(a.frame_id, data)
         self._note(a, f"{message.name} with {signal} = {value:g}, counter {counter}")
-        if message.name == layout.CONTROL:
-            a.done = True  # one forged run state is enough
+        if message.name == layout.CONTROL and not a.spec.option("count"):
+            a.done = True  # one forged run state is enough, unless a count asks for more
 
     def _babble(self, a: _Active, k: int) -> None:
         assert a.frame_id is not None
@@ -499,14 +499,41 @@ class FaultInjector:
         count = int(due)
         a.state["carry"] = due - count
         t0 = self.clock()
+        valid = a.spec.option("valid")
         for i in range(count):
-            data = bytes(a.rng.getrandbits(8) for _ in range(8))
+            data = (self._valid_babble(a) if valid
+                    else bytes(a.rng.getrandbits(8) for _ in range(8)))
+            if data is None:
+                a.affected -= 1
+                continue  # nothing of the ID sniffed yet: no values to start from
             at = t0 + i * self.dt / max(count, 1)
             self._send_attacker(a.frame_id, data,
                                 at=at if self._medium is not None else None)
         a.affected += count
         if count and a.affected == count:
             self._note(a, f"babbling {a.spec.target} at {rate:g} frames/s")
+
+    def _valid_babble(self, a: _Active) -> bytes | None:
+        """A babbled frame in the ID's own layout: the last values sniffed, the next
+        counter, a correct CRC (secured: the next freshness, a guessed MAC), so only the
+        receivers' counter, Cycle and plausibility rules can refuse it."""
+        assert a.frame_id is not None
+        history = self._sniffed.get(a.frame_id)
+        if not history:
+            return None
+        message = self.codec.message(a.frame_id)
+        last = history[-1]  # the newest values; the counter runs on from the babbler's own
+        x = int.from_bytes(last[:8], "little")
+        counter = (a.state.get("counter", (x >> COUNTER_SHIFT) & 0xF) + 1) % COUNTER_MODULO
+        a.state["counter"] = counter
+        payload = (x & ~(0xFF | (0xF << COUNTER_SHIFT))) | (counter << COUNTER_SHIFT)
+        payload |= crc_of_payload(data_id_state(message.data_id), payload)
+        data = payload.to_bytes(8, "little")
+        if self.secured and len(last) == SECURED_LENGTH:
+            low = int.from_bytes(last[8:8 + FRESHNESS_BYTES], "little") + 1
+            data += (low % (1 << (8 * FRESHNESS_BYTES))).to_bytes(FRESHNESS_BYTES, "little")
+            data += bytes(a.rng.getrandbits(8) for _ in range(MAC_BYTES))
+        return data
 
     # -- node and controller faults ------------------------------------------------------------
     def _node_fault(self, a: _Active) -> None:

@@ -218,6 +218,13 @@ def parse_fault(r: TableReader, n: int, end: float) -> FaultSpec:
     spec = FaultSpec(kind, target, start, duration, seed, tuple(options))
     if kind == "masquerade":
         _check_masquerade(r, spec, n)
+    if kind == "corrupt" and spec.option("repair_crc") and 0 <= spec.option("bit") < 8:
+        raise r.fail("bit", f"bit {spec.option('bit')} is in the E2E CRC byte (bits 0..7), "
+                            "which repair_crc recomputes: the frame would not change; "
+                            "pick a bit of 8..63")
+    if kind == "babble" and spec.option("valid") and spec.target.startswith("0x"):
+        raise r.fail("valid", f"{spec.target} is a bare frame ID: a valid babble needs a "
+                              "message of the DBC as target (its layout, CRC and counter)")
     if kind == "bit_errors" and spec.option("count") < 1:
         raise r.fail("count", "must be at least 1")
     r.finish()
@@ -259,6 +266,14 @@ def _check_masquerade(r: TableReader, spec: FaultSpec, n: int) -> None:
     if signal not in names:
         raise r.fail("signal", f"{signal!r} is no signal of {spec.target} (one of "
                                + ", ".join(names) + ")")
+    if signal in ("Position", "Velocity"):  # offsets to the real value (hil.faults)
+        return
+    _, value = masquerade_target(spec)
+    sig = message.get_signal_by_name(signal)
+    lo, hi = sig.minimum, sig.maximum
+    if lo is not None and hi is not None and not lo <= value <= hi:
+        raise r.fail("value", f"{value:g} is outside {spec.target}.{signal}'s range "
+                              f"[{lo:g}, {hi:g}] (the DBC's): no receiver could decode it")
 
 
 def parse_option_text(text: str) -> dict[str, Any]:
