@@ -548,20 +548,28 @@ class PlantNode:
         while self.clock() < t_end and self._diag_of_cycle[self.cycle] < expected:
             if pump(0.01) is True:
                 break  # nothing more can come
-        self._send_final(RunState.STOPPED, self.cycle + 1)
+        self._send_final(RunState.STOPPED, self.cycle + 1, pump)
 
-    def _send_final(self, run_state: RunState, cycle: int) -> None:
+    def _send_final(self, run_state: RunState, cycle: int, pump: Pump | None = None) -> None:
         """The last run state, twice: an event stream refuses the first frame after a lost
         one and re-synchronises on it (bus.stream, EVENT), so after a lost PLANT_Control
         one STOPPED would leave every ECU running until its idle timeout. The second
         frame costs nothing where the first got through (a run state only moves on).
         Both bypass a fault injector's filter: ending the run is the harness's, not part
         of the experiment (a plant silent to the end would otherwise leave every ECU
-        process running until its idle timeout)."""
+        process running until its idle timeout). With `pump`, one cycle passes between
+        the two: a controller with one transmit buffer per ID (simcan) would otherwise
+        overwrite the first with the second before it is on the wire, and the receivers
+        would see a counter jump instead of two frames."""
         network = self.network
         tx_filter, network.tx_filter = network.tx_filter, None
         try:
             self.send_control(run_state, cycle)
+            if pump is not None:
+                t_end = self.clock() + self.dt
+                while self.clock() < t_end:
+                    if pump(t_end - self.clock()) is True:
+                        break  # nothing more can come: nothing to wait for
             self.send_control(run_state, cycle, run_info=False)
         finally:
             network.tx_filter = tx_filter

@@ -171,6 +171,38 @@ def test_bit_faults_on_a_bus_without_bit_time_are_refused_before_the_run(
         assert "Traceback" not in res.stderr and not out.exists()
 
 
+def test_the_final_stopped_reaches_the_wire_twice_on_a_fast_bus(tmp_path: Path) -> None:
+    """One transmit buffer per ID: the second STOPPED must not overwrite the first before
+    it is sent (the receivers would count a counter jump on PLANT_Control)."""
+    out = tmp_path / "run"
+    res = hil("run", "case2", "--end", "0.1", "--no-diag", "--no-figures", "--bus",
+              "simcan,bitrate=5000000", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    control = [m for m in can.LogReader(out / "capture.log")
+               if m.arbitration_id == layout.CONTROL_ID]
+    stopped = [m for m in control if m.data[1] >> 4 == int(layout.RunState.STOPPED)]
+    assert len(stopped) == 2
+    counters = [m.data[1] & 0xF for m in control]
+    assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
+    receivers = json.loads((out / "metrics.json").read_text())["extra"]["faults"]["receivers"]
+    assert not any("0x010" in counts for counts in receivers.values())
+
+
+def test_bus_off_returns_after_every_recovery_even_one_shorter_than_a_cycle(
+        tmp_path: Path) -> None:
+    """At 5 Mbit/s a recovery (128 x 11 bits) takes 0.28 ms, less than the 1 ms cycle: the
+    fault must still drive the node bus-off again, for its whole window."""
+    out = tmp_path / "run"
+    res = hil("run", "case2", "--end", "0.3", "--no-diag", "--no-figures", "--bus",
+              "simcan,bitrate=5000000", "--out", str(out),
+              "--fault", "bus_off:ECU4,start=0.15,duration=0.03")
+    assert res.returncode == 0, res.stderr
+    timed = json.loads((out / "metrics.json").read_text())["extra"]["timed_bus"]
+    episodes = [t for t in timed["nodes"]["ECU4"]["transitions"] if t["to"] == "ERROR"]
+    assert len(episodes) >= 10
+    assert all(0.15 <= t["time_s"] < 0.15 + 0.03 + 0.01 for t in episodes)  # bus time
+
+
 def test_fd_frames_need_a_data_bit_rate() -> None:
     with pytest.raises(ValueError, match="data_bitrate"):
         TimedBusOptions.from_spec({"bitrate": 500_000, "frames": "fd"})

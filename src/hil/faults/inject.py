@@ -56,6 +56,7 @@ from hil.scenario.faults import (
 if TYPE_CHECKING:
     from bus.network import Network
     from bus.simcan import Medium
+    from bus.simcan.controller import BitErrors
     from ecu.node import EcuNode
     from plant.node import PlantNode
 
@@ -561,25 +562,27 @@ class FaultInjector:
             self._note(a, "restarts in BOOT")
         a.done = True
 
-    def _bit_errors(self, a: _Active, count: int) -> None:
+    def _bit_errors(self, a: _Active, count: int) -> BitErrors:
         assert self._medium is not None
         target = a.spec.target
         frame_id = a.spec.option("id") if a.spec.kind == "bit_errors" else -1
-        self._medium.inject_bit_errors(count, node=target,
-                                       arbitration_id=None if frame_id < 0 else frame_id)
+        rule = self._medium.inject_bit_errors(
+            count, node=target, arbitration_id=None if frame_id < 0 else frame_id)
         a.affected += count
         self._note(a, f"next {count} transmission attempts of {target} destroyed")
+        return rule
 
     def _bus_off(self, a: _Active) -> None:
         assert self._medium is not None
         from can.bus import BusState
 
         node = self._medium.node(a.spec.target)
-        if node.state is not BusState.ERROR and not a.state.get("armed"):
-            self._bit_errors(a, BUS_OFF_ERRORS)
-            a.state["armed"] = True
-        elif node.state is BusState.ERROR:
-            a.state["armed"] = False  # off now; re-armed when it has recovered
+        rule = a.state.get("rule")
+        # armed again once the last burst is spent and the node is back on the bus: a
+        # recovery can take less than a cycle (128 x 11 bits are 0.28 ms at 5 Mbit/s), so
+        # the node need not be seen bus-off at a cycle start in between
+        if node.state is not BusState.ERROR and (rule is None or not rule.remaining):
+            a.state["rule"] = self._bit_errors(a, BUS_OFF_ERRORS)
 
     def summary(self) -> list[dict[str, Any]]:
         """Per spec: what it was and how many frames or actions it affected."""

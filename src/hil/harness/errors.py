@@ -26,18 +26,12 @@ class RunInterrupted(RunError):
     exit_code = 130
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled as Ctrl-C is (`hil` installs the handler): the run stops, keeps
-    its capture and writes what it recorded, and the command exits 130."""
-
-    def __init__(self, signum: int = signal.SIGTERM) -> None:
-        super().__init__(signal.Signals(signum).name)
-
-
 def raise_terminated(signum: int, frame: object) -> None:
-    """The SIGTERM handler `hil` installs while a command runs."""
+    """The SIGTERM handler `hil` installs while a command runs: the run stops as on
+    Ctrl-C (a KeyboardInterrupt that carries the signal's name), keeps its capture and
+    writes what it recorded, and the command exits 130."""
     del frame
-    raise Terminated(signum)
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 class RunawayError(RunError):
@@ -67,8 +61,7 @@ class RunFailed(RunError):
 
 def describe(cause: BaseException) -> str:
     """The one-line reason a run reports for `cause`."""
-    if isinstance(cause, Terminated):
-        return f"interrupted ({cause})"
     if isinstance(cause, KeyboardInterrupt):
-        return "interrupted (Ctrl-C)"
+        signame = cause.args[0] if cause.args and str(cause.args[0]).startswith("SIG") else ""
+        return f"interrupted ({signame or 'Ctrl-C'})"
     return str(cause) or type(cause).__name__
