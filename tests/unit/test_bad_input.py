@@ -120,3 +120,17 @@ def test_one_stray_frame_far_off_does_not_allocate_a_bin_per_second(tmp_path: Pa
                     "(900000000.0) vcan0 700#D011060100000000\n")
     load = analyze(path).report.bus.load
     assert load.full_seconds == 899_999_999 and len(load.per_second) == 1
+
+
+def test_a_fault_that_a_shorter_end_leaves_out_is_noted(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--end before a [[fault]]'s start: the run goes on (the file is valid), and says the
+    fault will not fire, naming the file and the entry."""
+    case = tmp_path / "late.toml"
+    case.write_text(load_scenario("case2").text
+                    + '\n[[fault]]\nkind = "drop"\ntarget = "ECU_State_5"\nstart = 0.5\n')
+    code, _, err = run_cli(["run", str(case), "--end", "0.02", "--no-figures", "--out",
+                            str(tmp_path / "run")], capsys)
+    assert code == 0
+    assert "late.toml: fault[0] (drop ECU_State_5 from 0.5 s)" in err
+    assert "will not fire" in err

@@ -134,7 +134,12 @@ def add_fault_arg(p: argparse.ArgumentParser) -> None:
 
 
 def faults_from_args(args: argparse.Namespace, scenario: Scenario) -> Scenario:
-    """The scenario with the --fault options added to its [[fault]] entries."""
+    """The scenario with the --fault options added to its [[fault]] entries; a note for
+    each entry of the file that a shorter --end leaves out (a --fault is refused)."""
+    for i, fault in enumerate(scenario.faults):
+        if fault.start >= scenario.end:
+            note(args, f"note: {scenario.source}: fault[{i}] ({fault.label()}) starts at or "
+                       f"after the run's end ({scenario.end:g} s): it will not fire")
     extra = tuple(fault_from_option(text, scenario, i)
                   for i, text in enumerate(getattr(args, "fault", []) or []))
     return dataclasses.replace(scenario, faults=scenario.faults + extra) if extra else scenario
