@@ -348,3 +348,55 @@ def test_sweep_json_is_one_object_and_quiet_is_silent(small_file, tmp_path):
                                capture_output=True, text=True, timeout=120)
         assert usage.returncode == 2, usage.stderr
         assert json.loads(usage.stdout)["error"]["type"] == "UsageError"
+
+
+#: 16 embedded points of about 0.3 s each: long enough to be interrupted mid-run
+SLOW = """
+name = "slow"
+base = "case1"
+metrics = ["max_abs_dl_m"]
+
+[set]
+"run.end" = 0.3
+
+[harness]
+kind = "embedded"
+
+[[axis]]
+key = "controller.kd"
+linear = { start = 10.0, stop = 160.0, step = 10.0 }
+"""
+
+
+@pytest.mark.parametrize("gap", [0.0, 0.3], ids=["together", "apart"])
+def test_two_ctrl_c_stop_a_pool_sweep_and_its_workers(tmp_path, gap):
+    """The second Ctrl-C used to interrupt the pool's shutdown and leave the workers for
+    the interpreter's exit to join, for ever: now it exits 130, workers gone."""
+    path = tmp_path / "slow.toml"
+    path.write_text(SLOW)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "sweep", str(path), "--out",
+                             str(out), "--workers", "2", "-q", "--no-figures"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    log = out / "points.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not (
+            log.exists() and log.read_bytes().count(b"\n") >= 2):
+        time.sleep(0.01)
+    assert proc.poll() is None, "the sweep finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    time.sleep(gap)
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, stderr = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("hil sweep did not exit after two Ctrl-C")
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):  # no worker of its session is left
+        os.killpg(proc.pid, 0)

@@ -86,8 +86,31 @@ def run_pool(sweep: Sweep, points: list[Point], workers: int) -> Iterator[dict]:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for future in done:
                 yield from future.result()
+    except BaseException:  # Ctrl-C, SIGTERM, or the sweep stopped reading
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop the workers now, without waiting for their batches (those points are not in
+    the log: a resumed sweep runs them). A second Ctrl-C while this runs is ignored: it
+    used to interrupt a waiting shutdown and leave the workers for the interpreter's
+    exit to join, for ever."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        workers = list((getattr(pool, "_processes", None) or {}).values())
+        for process in workers:
+            if process.is_alive():
+                process.terminate()  # SIGTERM: the workers' default action, exit
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in workers:
+            process.join(timeout=5.0)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=5.0)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        signal.signal(signal.SIGINT, previous)
 
 
 def run_dask(sweep: Sweep, points: list[Point], address: str) -> Iterator[dict]:
