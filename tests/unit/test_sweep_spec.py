@@ -191,6 +191,16 @@ def test_monte_carlo_draws_are_seeded_and_in_file_order():
     assert all(0.0005 <= p.params[1][1] <= 0.001 for p in a)
 
 
+def test_a_random_axis_takes_whole_numbers_as_docs_sweep_md_writes_them():
+    """`mean = 20000` is TOML's integer; the parameters of a distribution are numbers."""
+    text = GOOD.replace("linear = { start = 0.0005, stop = 0.001, num = 3 }",
+                        'random = { dist = "normal", mean = 20000, std = 1000 }')
+    text += "\n[monte_carlo]\nsamples = 3\nseed = 1\n"
+    axis = load_sweep_text(text).axes[1]
+    assert axis.distribution == ("normal", 20000.0, 1000.0)
+    assert isinstance(axis.distribution[1], float)
+
+
 def test_sweep_benchmark_runs():
     """benchmarks/bench_sweep.py stays runnable (its figures are in docs/performance.md)."""
     from pathlib import Path

@@ -301,6 +301,8 @@ class _Table:
             return default
         value = self.table[name]
         kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and int not in kinds:  # TOML's 18000 is a number too
+            kinds = (*kinds, int)
         if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
             want = {str: "a string", bool: "true or false", int: "an integer",
                     dict: "a table", list: "a list"}.get(kinds[0], "a number")
