@@ -227,7 +227,10 @@ def test_numbers_in_exponent_notation_are_numbers_and_bad_ones_are_named() -> No
     for spec, name in (("simcan,compute_time=abc", "compute_time"),
                        ("simcan,bitrate=5e5x", "bitrate"),
                        ("simcan,bitrate=150000.5", "bitrate"),
-                       ("simcan,data_bitrate=0", "data_bitrate")):
+                       ("simcan,data_bitrate=0", "data_bitrate"),
+                       ("simcan,stuffing=maybe", "stuffing"),
+                       ("simcan,tx_queue=lifo", "tx_queue"),
+                       ("simcan,auto_recovery=maybe", "auto_recovery")):
         with pytest.raises(ValueError, match=name):
             TimedBusOptions.from_spec(parse_bus_spec(spec).options)
 

@@ -34,6 +34,7 @@ from bus.network import Network
 from bus.secoc import KeyRing, SecOc
 from bus.simcan import BusOffError, Medium, SimCanBus, StateChange, TxBufferFull
 from bus.simcan.controller import tx_buffers_option
+from bus.simcan.medium import flag
 from bus.stats import BusStatistics
 from bus.stream import Monitor
 from ecu.errors import EcuFault
@@ -107,6 +108,17 @@ class TimedBusOptions:
                                 else value)
         if "tx_buffers" in values:
             values["tx_buffers"] = tx_buffers_option(values["tx_buffers"])
+        if "auto_recovery" in values:
+            try:
+                values["auto_recovery"] = bool(flag(values["auto_recovery"]))
+            except ValueError:
+                raise ValueError("auto_recovery must be true or false, got "
+                                 f"{values['auto_recovery']!r}") from None
+        for name, allowed in (("stuffing", ("exact", "worst")),
+                              ("tx_queue", ("priority", "fifo"))):
+            if name in values and values[name] not in allowed:
+                raise ValueError(f"{name} must be {' or '.join(map(repr, allowed))}, got "
+                                 f"{values[name]!r}")
         made = cls(**values)
         if (isinstance(made.bitrate, bool) or not isinstance(made.bitrate, int)
                 or made.bitrate < 0):
