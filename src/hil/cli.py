@@ -12,6 +12,7 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -19,7 +20,8 @@ import traceback
 
 EPILOG = """\
 exit codes: 0 success; 1 a run or analysis failed (the run directory says why);
-2 bad input (option, scenario file, bus spec, capture); 130 interrupted (Ctrl-C, SIGTERM).
+2 bad input (option, scenario file, bus spec, capture); 130 interrupted (Ctrl-C, SIGTERM);
+141 stdout closed by its reader (hil ... | head).
 
 example:
   hil run case2                      the main job on the embedded bus
@@ -117,6 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         return _interrupted()
+    except BrokenPipeError:  # stdout's reader left (`hil ... | head`): nothing to say
+        with contextlib.suppress(OSError):  # and nothing more to flush at exit
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except Exception as exc:  # a bug, not bad input: say so, keep the traceback behind --debug
         if args.debug:
             traceback.print_exc()

@@ -107,3 +107,18 @@ def test_quiet_silences_the_nodes_warnings_too(caplog, monkeypatch):
     assert main(["scenarios", "-q"]) == 0
     assert [r.getMessage() for r in caplog.records] == ["an error still prints"]
     assert logging.root.manager.disable == logging.NOTSET  # given back after the command
+
+
+def test_a_reader_that_leaves_early_is_no_internal_error() -> None:
+    """`hil ... | head`: stdout's reader gone is exit 141 (as a shell reports SIGPIPE),
+    without the 'internal error, please report it' of a bug."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "scenarios", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before hil has imported anything, let alone written
+    stderr = proc.stderr.read()
+    assert proc.wait(timeout=60) == 141, stderr
+    assert "internal error" not in stderr and "Traceback" not in stderr
