@@ -5,7 +5,8 @@ analysis of CAN was optimistic (Davis' counterexample: 3C where 3.5C happens, se
 tests/unit/test_rta.py). This is the revised analysis, per message m in priority order:
 
     C_m      worst-case frame time (`bus.timing.worst_case_bits`, `bus.framebits` for FD)
-    B_m      max C_k of lower-priority k (one frame already on the bus)
+    B_m      max C_k of lower-priority k (one frame already on the bus; messages without
+             a period count here too, `Aperiodic`)
     t_m      = B_m + E(t_m) + sum_{k in hep(m)} ceil((t_m + J_k) / T_k) n_k C_k
     Q_m      = ceil((t_m + J_m) / T_m)                  instances in the level-m busy period
     w_m(q)   = B_m + (q n_m + n_m - 1) C_m + E(w + C_m)
@@ -109,18 +110,41 @@ class ErrorModel:
 
 
 @dataclass(frozen=True)
+class Aperiodic:
+    """A message with no least inter-arrival time (no GenMsgCycleTime, or Spontaneous):
+    its response time cannot be bounded, but its frame is still on the bus, so it can
+    block every message of higher priority for one frame time (non-preemptive CAN)."""
+
+    name: str
+    frame_id: int
+    dlc: int
+    extended: bool = False
+    fd: bool = False
+    brs: bool = True
+
+    def priority(self) -> tuple[int, int, int]:
+        """As `Message.priority`."""
+        if self.extended:
+            return self.frame_id >> 18, 1, self.frame_id & 0x3FFFF
+        return self.frame_id, 0, 0
+
+
+@dataclass(frozen=True)
 class MessageSet:
-    """Messages plus what building them assumed and left out (for the report)."""
+    """Messages plus what building them assumed and left out (for the report);
+    `aperiodic` are left out of the analysis but count as blocking."""
 
     messages: tuple[Message, ...]
     assumptions: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
+    aperiodic: tuple[Aperiodic, ...] = ()
 
     def exclude(self, text: str) -> MessageSet:
         """Without the messages whose name contains `text` (e.g. "Diag")."""
         kept = tuple(m for m in self.messages if text not in m.name)
         note = f"excluded {len(self.messages) - len(kept)} messages whose name contains {text!r}"
-        return replace(self, messages=kept, notes=(*self.notes, note))
+        return replace(self, messages=kept, notes=(*self.notes, note),
+                       aperiodic=tuple(a for a in self.aperiodic if text not in a.name))
 
 
 def _ms(value: Fraction | None) -> float | None:
@@ -179,7 +203,8 @@ class Report:
                 "messages": [m.to_json() for m in self.messages]}
 
 
-def _frame_time(m: Message, tau: Fraction, data_tau: Fraction | None, stuffing: str) -> Fraction:
+def _frame_time(m: Message | Aperiodic, tau: Fraction, data_tau: Fraction | None,
+                stuffing: str) -> Fraction:
     if not m.fd:
         bits = worst_case_bits(m.dlc, extended=m.extended)
         if stuffing == "none":  # Davis: g + 8s + 13 + floor((g + 8s - 1) / 4), g = 34 | 54
@@ -208,6 +233,7 @@ class _Analysis:
     burst: int
     t_err: Fraction | None
     errors: bool
+    blocking: list[Fraction]  # per message: the longest aperiodic frame below it
 
     def errors_in(self, t: Fraction, i: int) -> Fraction:
         """E(t) at level i: each error costs an error frame and the longest hep frame."""
@@ -219,7 +245,7 @@ class _Analysis:
     def response(self, i: int) -> tuple[Fraction | None, str | None]:
         """(R_i, None), or (None, why) when the busy period is unbounded or too long."""
         C, T, J, n, tau = self.C, self.T, self.J, self.n, self.tau
-        B = max(C[i + 1:], default=Fraction(0))
+        B = max(max(C[i + 1:], default=Fraction(0)), self.blocking[i])
         level = sum(n[k] * C[k] / T[k] for k in range(i + 1))
         if self.errors and self.t_err:
             level += (ERROR_FRAME_BITS * tau + max(C[: i + 1])) / self.t_err
@@ -287,7 +313,12 @@ def analyse(messages: Iterable[Message] | MessageSet, bitrate: int, *,
             raise AnalysisInputError(f"error burst must be an int >= 0, got {burst!r}")
         if error_model.period_s is not None:
             t_err = _exact(error_model.period_s, "error period")
-    analysis = _Analysis(tau, C, T, J, n, burst, t_err, error_model is not None)
+    # a frame without a period still blocks the messages above it (one frame time)
+    aperiodic = [(a.priority(), _frame_time(a, tau, data_tau, stuffing))
+                 for a in given.aperiodic]
+    blocking = [max((c for p, c in aperiodic if p > m.priority()), default=Fraction(0))
+                for m in order]
+    analysis = _Analysis(tau, C, T, J, n, burst, t_err, error_model is not None, blocking)
     results = []
     for i, m in enumerate(order):
         D = T[i] if m.deadline_s is None else _exact(m.deadline_s, "deadline")
@@ -305,6 +336,10 @@ def analyse(messages: Iterable[Message] | MessageSet, bitrate: int, *,
         "no queueing jitter unless given",
         error_model.describe() if error_model else "error-free bus",
     ]
+    if given.aperiodic:
+        assumptions.append("messages without a period (" + ", ".join(
+            a.name for a in given.aperiodic) + "): not analysed; each counts as blocking "
+            "for the messages above it, and its own interference on them is assumed absent")
     multi = [f"{m.name} x{m.frames}" for m in order if m.frames > 1]
     if multi:
         assumptions.append("frames queued at once per activation: " + ", ".join(multi))
@@ -337,6 +372,7 @@ def messages_from_dbc(db_or_path: Database | str | Path, *, cycle_s: Seconds | N
         raise AnalysisInputError(f"frames names messages not in {label}: "
                                  f"{sorted(set(frames) - names)}")
     notes: list[str] = []
+    aperiodic: list[Aperiodic] = []
     periodic: list[tuple[Any, int]] = []
     kinds: dict[str, list[str]] = {}
     for m in db.messages:
@@ -346,7 +382,10 @@ def messages_from_dbc(db_or_path: Database | str | Path, *, cycle_s: Seconds | N
                                      "int >= 0 (ms)")
         if not cycle or send in _NOT_PERIODIC:
             why = "no GenMsgCycleTime" if not cycle else f"send type {send}"
-            notes.append(f"{m.name}: {why}, not analysed (no least inter-arrival time)")
+            notes.append(f"{m.name}: {why}, not analysed (no least inter-arrival time); "
+                         "counted as blocking")
+            aperiodic.append(Aperiodic(m.name, m.frame_id, m.length,
+                                       extended=m.is_extended_frame, fd=m.is_fd))
             continue
         periodic.append((m, cycle))
         kinds.setdefault(send or "unset", []).append(m.name)
@@ -372,7 +411,7 @@ def messages_from_dbc(db_or_path: Database | str | Path, *, cycle_s: Seconds | N
                        ("unset", "no GenMsgSendType: analysed as cyclic")):
         if send in kinds:
             assumptions.append(f"{send} ({len(kinds[send])} messages): {what}")
-    return MessageSet(tuple(out), tuple(assumptions), tuple(notes))
+    return MessageSet(tuple(out), tuple(assumptions), tuple(notes), tuple(aperiodic))
 
 
 def shortest_feasible_cycle(build: Callable[[Fraction], MessageSet], bitrate: int, *,

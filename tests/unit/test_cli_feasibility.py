@@ -78,3 +78,44 @@ def test_shortest_cycle_at_the_actuation_deadline_and_on_fd() -> None:
     fd = json.loads(hil(*base, "--fd", "--data-bitrate", "5000000").stdout)
     assert fd["feasible"] and fd["shortest_cycle_ms"] < classic["shortest_cycle_ms"] / 2
     assert hil("feasibility", "case1", "--fd").returncode == 2
+
+
+def _dbc(path: Path, frames: list[tuple[int, str, int, int | None]]) -> Path:
+    """(id, name, bytes, GenMsgCycleTime ms or None) per message."""
+    lines = ['VERSION ""', "", "NS_ :", "", "BS_:", "", "BU_: A", ""]
+    for fid, name, size, _ in frames:
+        lines += [f"BO_ {fid} {name}: {size} A",
+                  f' SG_ S : 0|{8 * size}@1+ (1,0) [0|0] "" Vector__XXX', ""]
+    lines += ['BA_DEF_ BO_  "GenMsgCycleTime" INT 0 65535;', 'BA_DEF_DEF_  "GenMsgCycleTime" 0;']
+    lines += [f'BA_ "GenMsgCycleTime" BO_ {fid} {ms};' for fid, _, _, ms in frames if ms]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_a_message_without_a_period_still_blocks_those_above_it(tmp_path: Path) -> None:
+    """Non-preemptive CAN: an 8-byte aperiodic frame below a periodic one can hold the bus
+    when it is released, so it must be in the blocking term (it used to be dropped)."""
+    with_blocker = _dbc(tmp_path / "a.dbc", [(0x100, "Brake", 8, 10), (0x400, "Hmi", 8, None)])
+    alone = _dbc(tmp_path / "b.dbc", [(0x100, "Brake", 8, 10)])
+    rows = {}
+    for path in (with_blocker, alone):
+        res = hil("feasibility", str(path), "--bitrate", "125000", "--json")
+        assert res.returncode == 0, res.stderr
+        rows[path.name] = json.loads(res.stdout)["messages"]
+    assert [m["name"] for m in rows["a.dbc"]] == ["Brake"]  # Hmi is not analysed itself
+    c = rows["b.dbc"][0]["transmission_ms"]
+    assert rows["b.dbc"][0]["wcrt_ms"] == pytest.approx(c)
+    assert rows["a.dbc"][0]["wcrt_ms"] == pytest.approx(2 * c)  # blocked by one 8-byte frame
+
+
+def test_a_dbc_without_periods_and_a_foreign_deadline_fraction(tmp_path: Path) -> None:
+    none = _dbc(tmp_path / "none.dbc", [(0x100, "Brake", 8, None)])
+    res = hil("feasibility", str(none))
+    assert res.returncode == 2
+    assert "none.dbc: no message to analyse" in res.stderr and "GenMsgCycleTime" in res.stderr
+    # a DBC of another train: --deadline-fraction applies to every message, and says so
+    other = _dbc(tmp_path / "other.dbc", [(0x100, "Brake", 8, 10), (0x120, "Speed", 4, 20)])
+    res = hil("feasibility", str(other), "--deadline-fraction", "0.5", "--json")
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    assert [m["deadline_ms"] for m in report["messages"]] == [5.0, 10.0]

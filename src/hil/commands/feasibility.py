@@ -70,7 +70,8 @@ def add_subparser(subparsers) -> None:
                         "as `hil run --bus simcan,...,frames=fd`): needs --data-bitrate")
     p.add_argument("--deadline-fraction", type=positive_float, default=None, metavar="F",
                    help="deadline F x cycle for the sensor, state and command frames (0.8: "
-                        "the actuation instant); default: the period")
+                        "the actuation instant; a DBC without them: every message); "
+                        "default: the period")
     p.add_argument("--shortest", action="store_true",
                    help="bisect for the shortest control cycle (0.1..100 ms, to 10 µs) at "
                         "which the set is feasible, and analyse that cycle")
@@ -109,10 +110,18 @@ def message_set(args: argparse.Namespace, cycle_s: Fraction | None = None) -> Me
     if n >= layout.MIN_CARRIAGES:  # this train's DBC: multiplexed pages are sent together
         frames = {m.name: layout.frames_per_transmission(m.name, n) for m in db.messages}
     messages = messages_from_dbc(db, cycle_s=cycle_s, frames=frames)
+    if not messages.messages:
+        raise FeasibilityInputError(
+            f"{args.case}: no message to analyse: none of its {len(db.messages)} messages has "
+            'a GenMsgCycleTime (BA_ "GenMsgCycleTime" BO_ <id> <ms>;) and a cyclic send '
+            "type, which give the periods the analysis needs")
     if args.no_diag:
         messages = messages.exclude("ECU_Diag_")
     if args.steady:
         messages = messages.exclude(layout.CONTROL).exclude(layout.RUN_INFO)
+    if not messages.messages:
+        raise FeasibilityInputError(f"{args.case}: no message to analyse: --no-diag / "
+                                    "--steady left none")
     fraction = getattr(args, "deadline_fraction", None)
     if fraction is not None or getattr(args, "fd", False):
         messages = _adjusted(messages, fraction, getattr(args, "fd", False))
@@ -124,16 +133,22 @@ def _adjusted(messages: MessageSet, fraction: float | None, fd: bool) -> Message
     every frame as CAN FD with bit-rate switching."""
     out, notes = [], list(messages.notes)
     factor = None if fraction is None else Fraction(str(fraction))
+    # a DBC of another train has no actuation chain of ours: the fraction applies to all
+    chain = any(m.name.startswith(ACTUATION_CHAIN) for m in messages.messages)
     for m in messages.messages:
-        if factor is not None and m.name.startswith(ACTUATION_CHAIN):
+        if factor is not None and (m.name.startswith(ACTUATION_CHAIN) or not chain):
             m = replace(m, deadline_s=Fraction(m.period_s) * factor)
         out.append(replace(m, fd=True, brs=True) if fd else m)
     if factor is not None:
         notes.append(f"deadline {float(factor):g} x period for the sensor, state and command "
-                     "frames (the actuation instant)")
+                     "frames (the actuation instant)" if chain else
+                     f"deadline {float(factor):g} x period for every message (the DBC has no "
+                     "PLANT_Sensor / ECU_State / ECU_Command chain)")
+    aperiodic = messages.aperiodic
     if fd:
         notes.append("every frame as CAN FD with bit-rate switching (8 bytes)")
-    return replace(messages, messages=tuple(out), notes=tuple(notes))
+        aperiodic = tuple(replace(a, fd=True, brs=True) for a in aperiodic)
+    return replace(messages, messages=tuple(out), notes=tuple(notes), aperiodic=aperiodic)
 
 
 def run(args: argparse.Namespace) -> int:
