@@ -75,3 +75,16 @@ def test_missing_file_lists_builtins():
 def test_load_text_round_trip_keeps_source_text():
     s = load_text(BASE, "x.toml")
     assert s.text == BASE and s.name == "case1"
+
+
+def test_overlapping_skids_make_one_window_that_ends_with_the_last():
+    """Two skids on carriage 2 (0.6-1.0 s and 0.8-1.1 s): adhesion is back at 1.1 s, not
+    at 1.0 (the metrics' recovery starts there); a later skid is a window of its own."""
+    text = load_scenario("case1").text + "".join(
+        f"\n[[skid]]\ncarriage = {c}\nstart = {a}\nduration = {d}\nmu = 0.05\n"
+        for c, a, d in ((2, 0.6, 0.4), (2, 0.8, 0.3), (5, 1.1, 0.2), (4, 2.0, 0.5)))
+    events = [e for e in load_text(text, "x.toml").events if e[1].startswith("adhesion")]
+    assert events == [(0.6, "adhesion loss"), (1.3, "adhesion recovered"),
+                      (2.0, "adhesion loss"), (2.5, "adhesion recovered")]
+    with pytest.raises(ScenarioError, match=r"skid\[0\]\.duration: the skid ends at 25\.6 s"):
+        load_text(text.replace("duration = 0.4", "duration = 25.0"), "x.toml")

@@ -262,13 +262,12 @@ def _parse(source: str, doc: dict[str, Any]) -> Scenario:
         start = sk.number("start", nonneg=True)
         duration = sk.number("duration", positive=True)
         _event_time(sk, "start", start)
-        _event_time(sk, "duration", start + duration)
+        if start + duration > end:
+            raise sk.fail("duration", f"the skid ends at {start + duration:g} s (start + "
+                                      f"duration), after the run's end ({end:g} s)")
         skids.append(AdhesionEvent(carriage - 1, start, duration, sk.number("mu", positive=True)))
         sk.finish()
-    for s in sorted({e.start for e in skids}):
-        events.append((s, "adhesion loss"))
-    for s in sorted({e.start + e.duration for e in skids}):
-        events.append((s, "adhesion recovered"))
+    events += _adhesion_windows(skids)
 
     disturbances = []
     for d in top.tables("disturbance"):
@@ -377,6 +376,24 @@ def builtin_names() -> list[str]:
     folder = resources.files("hil.scenario") / "builtin"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
+
+
+def _adhesion_windows(skids: list[AdhesionEvent]) -> list[tuple[float, str]]:
+    """One `adhesion loss` where a group of overlapping (or touching) skids starts, on any
+    carriages, and one `adhesion recovered` where the group's last skid ends: while one
+    skid of the group lasts, some carriage is still on low adhesion."""
+    events: list[tuple[float, str]] = []
+    group: list[float] | None = None
+    for start, stop in sorted((e.start, e.start + e.duration) for e in skids):
+        if group is not None and start <= group[1]:
+            group[1] = max(group[1], stop)
+            continue
+        if group is not None:
+            events += [(group[0], "adhesion loss"), (group[1], "adhesion recovered")]
+        group = [start, stop]
+    if group is not None:
+        events += [(group[0], "adhesion loss"), (group[1], "adhesion recovered")]
+    return events
 
 def load_text(text: str, source: str = "<string>") -> Scenario:
     try:
