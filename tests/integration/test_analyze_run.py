@@ -190,3 +190,28 @@ def test_a_virtual_time_capture_shows_no_jitter(case2) -> None:
     assert len(measured) >= 18
     for name, j in measured.items():
         assert j["max_abs_deviation_us"] == 0.0 and j["mean_deviation_us"] == 0.0, name
+
+
+def test_one_lost_sensor_frame_does_not_move_the_settle_time(tmp_path: Path) -> None:
+    """A capture short of one PLANT_Sensor_2 frame after the train settled: the settle
+    time is the intact capture's (the gap neither breaks nor confirms the band), and the
+    tracking metrics are listed as computed from the samples present."""
+    out = tmp_path / "run"
+    res = hil("run", "case1", "--end", "0.3", "--no-figures", "--no-diag", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    lines = (out / "capture.log").read_text().splitlines(keepends=True)
+    sensor_2 = [i for i, line in enumerate(lines) if " 101#" in line]
+    assert len(sensor_2) == 300
+    cut = tmp_path / "cut.log"
+    cut.write_text("".join(lines[:sensor_2[200]] + lines[sensor_2[200] + 1:]))
+    reports = {}
+    for capture in (out / "capture.log", cut):
+        res = hil("analyze", str(capture), "--no-figures", "--json")
+        assert res.returncode == 0, res.stderr
+        reports[capture.name] = json.loads(res.stdout)["metrics"]
+    whole, gap = reports["capture.log"], reports["cut.log"]
+    settle = whole["windows"][0]["settle_time"]
+    assert settle is not None and settle < 0.2
+    assert gap["windows"][0]["settle_time"] == settle
+    assert "1 in 'start'" in gap["extra"]["unavailable"]["windows.settle_time"]
+    assert "windows.settle_time" not in whole["extra"].get("unavailable", {})

@@ -71,11 +71,18 @@ def test_no_recovery_or_no_return_is_null_with_a_reason():
         "max_error_after_recovery_kmh": "the run ends within 1 s of the adhesion recovery"}
     assert "after 0 s; max |v - v*| from 1 s after it - (the run ends within the second)" \
         in format_table(m)
-    # a NaN in the trace (a lost frame) is out of the band and never a number in the JSON
+    # a NaN in the trace (a lost frame in a capture) neither breaks nor confirms the band:
+    # the samples present decide (the analysis lists the metric as from them), and the
+    # JSON never holds a NaN
     err = np.zeros((500, 2))
     err[400, 1] = math.nan
     m = _metrics(_trace(err), [(1.0, "adhesion loss"), (2.0, "adhesion recovered")])
-    assert m.reconvergence_s == pytest.approx(2.01)
+    assert m.reconvergence_s == 0.0 and m.max_error_after_recovery_kmh == 0.0
+    err[300:, 0] = math.nan  # nothing known of carriage 1; carriage 2 out until 3 s
+    err[200:300, 1] = 1.0
+    m = _metrics(_trace(err), [(1.0, "adhesion loss"), (2.0, "adhesion recovered")])
+    assert m.reconvergence_s == pytest.approx(1.0)
+    err[:, :] = math.nan  # no sample at all after the recovery: not known, not "never"
+    m = _metrics(_trace(err), [(1.0, "adhesion loss"), (2.0, "adhesion recovered")])
     out = json.loads(json.dumps(m.to_json(), allow_nan=False))
-    assert out["max_error_after_recovery_kmh"] is None
-    assert "max_error_after_recovery_kmh" in out["extra"]["unavailable"]
+    assert out["reconvergence_s"] is None and out["max_error_after_recovery_kmh"] is None

@@ -48,6 +48,7 @@ from hil.analysis.report import (
 from hil.analysis.result import Analysis
 from hil.results.jsonio import field_key, null_paths, write_json
 from hil.results.metrics import Metrics, compute_metrics
+from hil.results.trace import Trace
 
 HARNESS = "capture"
 EVENTS_FROM = ("AdhesionLimited flags of the sensor frames: 'adhesion loss' at the first "
@@ -269,6 +270,27 @@ def _incomplete(published: Metrics, unavailable: dict[str, str]) -> dict[str, st
     return out
 
 
+def _gaps(metrics: Metrics, trace: Trace) -> dict[str, str]:
+    """The tracking metrics that skipped missing speed samples (lost or damaged sensor
+    frames): what they are computed from, for the "incomplete" list."""
+    tr = trace.view()
+    missing = ~np.isfinite(tr.v).all(axis=1) & np.isfinite(tr.v_ref)
+    if not missing.any():
+        return {}
+    where = []
+    for w in metrics.windows:
+        count = int(np.count_nonzero(missing & (tr.t >= w.start - 1e-12)
+                                     & (tr.t < w.end - 1e-12)))
+        if count:
+            where.append(f"{count} in '{w.label}'")
+    why = ("from the samples present: cycles without a speed sample (lost or damaged "
+           f"frames; {', '.join(where)}) are skipped, neither in nor out of the band")
+    keys = ["windows.settle_time", "windows.rms_error_kmh", "windows.max_error_kmh"]
+    if metrics.recovery_s is not None and (missing & (tr.t >= metrics.recovery_s)).any():
+        keys += ["reconvergence_s", "max_error_after_recovery_kmh"]
+    return dict.fromkeys(keys, why)
+
+
 def analyze(path: str | Path, *, dbc: str | Path | None = None,
             bitrate: int = DEFAULT_BITRATE, progress: Progress | None = None,
             per_frame: bool = False) -> Analysis:
@@ -314,6 +336,8 @@ def analyze(path: str | Path, *, dbc: str | Path | None = None,
             decel=decel if decel is not None else math.nan)
         published = _null_unavailable(metrics, unavailable)
         incomplete = _incomplete(published, unavailable)
+        incomplete.update({k: why for k, why in _gaps(published, trace).items()
+                           if k not in unavailable and k not in incomplete})
     else:
         published = _no_cycles(run_name(path), n)
         unavailable = {"all run metrics": "the capture holds no complete control cycle"}

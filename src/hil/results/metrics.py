@@ -164,7 +164,11 @@ def compute_metrics(trace: Trace, *, scenario: str, harness: str, dt: float,
     t = tr.t
     duration = float(t[-1] + dt) if len(t) else 0.0
     err = tr.v - tr.v_ref[:, None]
-    ok = np.all(np.abs(err) < TRACKING_BAND_KMH * MS_PER_KMH, axis=1)
+    # a missing sample (a lost frame in a capture: NaN) neither breaks nor confirms the
+    # band: the settle time is that of the samples present (the analysis lists it)
+    known = np.isfinite(err)
+    with np.errstate(invalid="ignore"):
+        ok = np.all((np.abs(err) < TRACKING_BAND_KMH * MS_PER_KMH) | ~known, axis=1)
     windows = []
     hold = max(round(HOLD_S / dt), 1)
     for label, t0, t1 in _window_edges(duration, events):
@@ -172,12 +176,13 @@ def compute_metrics(trace: Trace, *, scenario: str, harness: str, dt: float,
         idx = np.flatnonzero(sel)
         if idx.size == 0:
             continue
-        s = _settle_index(ok[idx], hold)
-        if s is None:
+        s = _settle_index(ok[idx], hold) if known[idx].any() else None
+        e = err[idx[s]:idx[-1] + 1] if s is not None else err[:0]
+        e = e[np.isfinite(e)]
+        if s is None or e.size == 0:
             settle, rms, mx = None, None, None
         else:
             settle = max(round(float(t[idx[s]] - t0), 9), 0.0)
-            e = err[idx[s]:idx[-1] + 1]
             rms = float(np.sqrt(np.mean(e * e)) / MS_PER_KMH)
             mx = float(np.max(np.abs(e)) / MS_PER_KMH)
         conv: list[float | None] = []
@@ -236,18 +241,21 @@ def _after_recovery(t: np.ndarray, err: np.ndarray, events: Sequence[tuple[float
                     duration: float) -> tuple[float | None, float | None, float | None]:
     """(the last adhesion recovery within the run, the reconvergence s after it, max
     |v - v*| km/h from RECOVERY_GRACE_S after it); None where there is no recovery, it
-    never comes back or the run ends first (a NaN in the trace is out of the band)."""
+    never comes back or the run ends first (a missing sample, NaN, neither breaks nor
+    confirms the band, as for the settle time)."""
     recovered = [e for e, label in events if label == RECOVERED and 0.0 < e < duration]
     if not recovered or not len(t):
         return None, None, None
     r0 = max(recovered)
     sel = t >= r0 - 1e-9
     with np.errstate(invalid="ignore"):
-        ok = np.all(np.abs(err[sel]) < RECOVERY_BAND_KMH * MS_PER_KMH, axis=1)
-    back = _settle_index(ok)
+        ok = np.all((np.abs(err[sel]) < RECOVERY_BAND_KMH * MS_PER_KMH)
+                    | ~np.isfinite(err[sel]), axis=1)
+    back = _settle_index(ok) if np.isfinite(err[sel]).any() else None
     reconvergence = None if back is None else max(round(float(t[sel][back] - r0), 9), 0.0)
-    late = t >= r0 + RECOVERY_GRACE_S - 1e-9
-    worst = float(np.max(np.abs(err[late])) / MS_PER_KMH) if late.any() else None
+    late = err[t >= r0 + RECOVERY_GRACE_S - 1e-9]
+    late = late[np.isfinite(late)]
+    worst = float(np.max(np.abs(late)) / MS_PER_KMH) if late.size else None
     return r0, reconvergence, worst
 
 
