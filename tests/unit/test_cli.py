@@ -122,3 +122,19 @@ def test_a_reader_that_leaves_early_is_no_internal_error() -> None:
     stderr = proc.stderr.read()
     assert proc.wait(timeout=60) == 141, stderr
     assert "internal error" not in stderr and "Traceback" not in stderr
+
+
+def test_scenarios_prints_a_builtin_file_that_loads_as_it(tmp_path, capsys) -> None:
+    """`hil scenarios case2 > my.toml`: the shipped text, comments and all, which loads as
+    the built-in case does; an unknown name lists the known ones."""
+    from hil.scenario import load_scenario
+
+    assert main(["scenarios", "case2"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("# Case 2 of the paper")
+    (tmp_path / "my.toml").write_text(text)
+    mine, shipped = load_scenario(str(tmp_path / "my.toml")), load_scenario("case2")
+    assert (mine.n, mine.dt, mine.events, mine.gains) == (shipped.n, shipped.dt,
+                                                           shipped.events, shipped.gains)
+    assert main(["scenarios", "case9"]) == 2
+    assert "case1, case1-dry-rail" in capsys.readouterr().err
