@@ -520,3 +520,28 @@ def test_a_heat_map_labels_its_cells_from_the_table(tmp_path, monkeypatch):
     assert ax.get_xlabel().endswith("\nwith adhesion.substeps")
     assert ax.get_ylabel().endswith("\nwith actuator.electric.time_constant")
     plt.close(kept[0])
+
+
+def test_line_plots_draw_an_unstable_points_known_metric_at_its_value(tmp_path, monkeypatch):
+    """stability_ratio is known without the run: an unstable point's cross sits at its
+    value; a metric the run did not give (max |Δl|) puts the cross on the axis' foot."""
+    from hil.sweep import figures
+    from hil.sweep.store import rows
+
+    text = GOOD.replace('metrics = ["max_abs_dl_m", "settle_time_s"]',
+                        'metrics = ["max_abs_dl_m", "stability_ratio"]')
+    text = text.replace('[[axis]]\nkey = "controller.alpha1"\nvalues = [60.0, 120.0]\n', "")
+    sweep = load_sweep_text(text, "line.toml")
+    points = plan(sweep)
+    records = {p.id: {"metrics": {"max_abs_dl_m": None if p.index == 2 else 0.01,
+                                  "stability_ratio": 0.5 + p.index},
+                      "status": "unstable" if p.index == 2 else OK, "reason": ""}
+               for p in points}
+    kept = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: kept.append(fig) or path.name)
+    figures.line_plots(tmp_path, sweep, rows(sweep, points, records))
+    dl_ax, ratio_ax = kept[0].axes
+    crosses = [line for line in ratio_ax.lines if line.get_label() == "unstable"]
+    assert len(crosses) == 1 and list(crosses[0].get_ydata()) == [2.5]
+    foot = [line for line in dl_ax.lines if line.get_label() == "unstable"]
+    assert len(foot) == 1 and list(foot[0].get_ydata()) == [0.03]  # axes fraction

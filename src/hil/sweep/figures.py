@@ -286,6 +286,9 @@ def line_plots(out: Path, sweep: Sweep, table: list[dict]) -> str:
         px: list[float] = []
         py: list[float] = []
         bad: dict[str, list[float]] = {UNSTABLE: [], FAILED: []}
+        # a metric known without the run (stability_ratio, alpha1): at its value
+        known: dict[str, tuple[list[float], list[float]]] = {UNSTABLE: ([], []),
+                                                             FAILED: ([], [])}
         for x, value in zip(xs, axis.values, strict=True):
             row = by_value.get(value)
             if row is None:
@@ -293,13 +296,19 @@ def line_plots(out: Path, sweep: Sweep, table: list[dict]) -> str:
             if row["status"] == OK and row.get(metric) is not None:
                 px.append(x * xscale)
                 py.append(float(row[metric]))
+            elif row["status"] in bad and row.get(metric) is not None:
+                known[row["status"]][0].append(x * xscale)
+                known[row["status"]][1].append(float(row[metric]))
             elif row["status"] in bad:
                 bad[row["status"]].append(x * xscale)
         ax.plot(px, py, "o-", ms=3.5, lw=1.2, color="tab:blue", label="ok")
         for mark, colour, label in ((UNSTABLE, "red", "unstable"), (FAILED, "black", "failed")):
-            if bad[mark]:
+            if known[mark][0]:
+                ax.plot(*known[mark], "x", color=colour, ms=7, mew=2, label=label)
+            if bad[mark]:  # no value: on the axis' foot
                 ax.plot(bad[mark], [0.03] * len(bad[mark]), "x", color=colour, ms=7, mew=2,
-                        transform=ax.get_xaxis_transform(), label=label, clip_on=False)
+                        transform=ax.get_xaxis_transform(),
+                        label=None if known[mark][0] else label, clip_on=False)
         ax.set_ylabel(metric_label(metric), fontsize=8)
         if py and set(py) <= {0.0, 1.0}:  # a yes/no metric
             ax.set_ylim(-0.15, 1.15)
