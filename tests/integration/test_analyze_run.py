@@ -215,3 +215,17 @@ def test_one_lost_sensor_frame_does_not_move_the_settle_time(tmp_path: Path) -> 
     assert gap["windows"][0]["settle_time"] == settle
     assert "1 in 'start'" in gap["extra"]["unavailable"]["windows.settle_time"]
     assert "windows.settle_time" not in whole["extra"].get("unavailable", {})
+
+
+def test_an_authenticated_runs_capture_is_this_trains(tmp_path: Path) -> None:
+    """`hil run --auth` sends FD frames: the analysis finds the train from its
+    PLANT_Control (the PDU's 8 bytes), not 'no frame of this train', and rebuilds it."""
+    out = tmp_path / "run"
+    res = hil("run", "case2", "--auth", "--end", "0.1", "--no-figures", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    res = hil("analyze", str(out / "capture.log"), "--no-figures", "--json")
+    assert res.returncode == 0, res.stderr
+    analysis = json.loads(res.stdout)["analysis"]
+    assert analysis["dbc"]["carriages_source"] == "PLANT_Control.Carriages"
+    assert "no frame of this train" not in res.stderr + res.stdout
+    assert analysis["run"]["cycles"] == 100

@@ -34,7 +34,7 @@ from hil.analysis import busstats
 from hil.analysis.bulk import decode_frames_bulk
 from hil.analysis.errors import AnalysisError
 from hil.analysis.feasibility import feasibility
-from hil.analysis.reader import ERROR, FD, CaptureFrames, read_capture
+from hil.analysis.reader import ERROR, EXTENDED, FD, REMOTE, CaptureFrames, read_capture
 from hil.analysis.rebuild import Decoded, Rebuilt, build_trace, decode_frames
 from hil.analysis.report import (
     AnalysisReport,
@@ -74,17 +74,19 @@ def _carriages_in_capture(frames: CaptureFrames) -> tuple[int | None, str, list[
     highest per-carriage ID present; also returns the decoded control frames."""
     probe = Codec(load_database(layout.MIN_CARRIAGES))
     controls = []
-    sel = np.flatnonzero((frames.arbitration_id == layout.CONTROL_ID) & (frames.flags == 0))
+    # 11-bit data frames, classic or FD (an authenticated run sends FD frames)
+    data_frames = (frames.flags & (EXTENDED | REMOTE | ERROR)) == 0
+    sel = np.flatnonzero((frames.arbitration_id == layout.CONTROL_ID) & data_frames)
     for i in sel.tolist():
         try:
-            decoded = probe.decode(layout.CONTROL_ID, frames.data[i])
+            decoded = probe.decode(layout.CONTROL_ID, frames.data[i][:8])  # FD: the PDU
         except DecodeError:
             continue
         if decoded.values:
             controls.append(decoded.values)
     if controls:
         return int(controls[0]["Carriages"]), "PLANT_Control.Carriages", controls
-    ids = set(np.unique(frames.arbitration_id[frames.flags == 0]).tolist())
+    ids = set(np.unique(frames.arbitration_id[data_frames]).tolist())
     highest = 0
     for base in layout.FAMILY_BASES:
         for k in range(layout.MAX_CARRIAGES, 0, -1):
