@@ -15,9 +15,6 @@ import hil
 from hil.cli import build_parser, main
 from hil.commands.common import json_text
 
-#: Commands written before these rules, by other hands; they take --json on their own.
-OWN_OUTPUT = {"feasibility"}
-
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
     parser = build_parser()
@@ -31,9 +28,10 @@ def test_every_option_has_help_and_every_command_an_example(name: str) -> None:
     missing = [a.dest for a in p._actions if not a.help or a.help == argparse.SUPPRESS]
     assert not missing, f"hil {name}: options without help: {missing}"
     text = p.format_help()
-    assert "example" in text.lower(), f"hil {name} --help shows no example"
-    if name not in OWN_OUTPUT:
-        assert "--json" in text and "--quiet" in text
+    # the README: every --help ends with an example (the epilog, after the options)
+    assert p.epilog and p.epilog.lower().startswith("example"), \
+        f"hil {name} --help does not end with an example"
+    assert "--json" in text and "--quiet" in text
 
 
 @pytest.mark.parametrize("name", ["run", "plant", "ecu"])

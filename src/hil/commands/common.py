@@ -144,10 +144,12 @@ def bus_of(args: argparse.Namespace, prog: str, *, default: str | None = None,
     note(args, f"{prog}: bus {chosen.spec} ({where})")
     if joinable and chosen.embedded:
         raise UsageError(
-            f"bus {chosen.spec} ({where}) is python-can's virtual bus, which lives "
-            "inside one process: no other node can join it, so this node would wait for "
-            f"nodes that cannot come. Use a bus other processes can join: {ways}. "
-            "`hil run CASE` runs every node in one process on the virtual bus")
+            f"bus {chosen.spec} ({where}) is an in-process bus"
+            + (" (simcan, CAN in virtual time)" if chosen.spec.interface == "simcan"
+               else " (python-can's virtual bus)")
+            + ", which lives inside one process: no other node can join it, so this node "
+            f"would wait for nodes that cannot come. Use a bus other processes can join: "
+            f"{ways}. `hil run CASE` runs every node in one process on it")
     return chosen
 
 

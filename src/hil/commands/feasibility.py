@@ -11,14 +11,8 @@ scenario's period. Exit code 0 if every frame meets its deadline, 1 if not.
 command) the deadline 0.8 T the plant applies commands at (docs/interface.md); `--fd`
 analyses the same 8-byte frames as CAN FD with bit-rate switching at `--data-bitrate`;
 `--shortest` bisects for the shortest control cycle at which the set is feasible.
-
-examples:
-  hil feasibility case1 --bitrate 500000            the paper's 1 ms cycle: infeasible
-  hil feasibility case1 --cycle-ms 10 --no-diag     a deployment's frame set at 10 ms
-  hil feasibility my.dbc --bitrate 250000 --json    any DBC with GenMsgCycleTime
-  hil feasibility case1 --no-diag --steady --deadline-fraction 0.8 --shortest
-                                                    the shortest cycle at 500 kbit/s
 """
+
 
 from __future__ import annotations
 
@@ -39,8 +33,18 @@ from bus.rta import (
     messages_from_dbc,
     shortest_feasible_cycle,
 )
-from hil.commands.common import positive_float, positive_int
+from hil.commands.common import add_output_args, positive_float, positive_int
 from hil.scenario import builtin_names, load_scenario
+
+EXAMPLES = """\
+examples:
+  hil feasibility case1 --bitrate 500000            the paper's 1 ms cycle: infeasible
+  hil feasibility case1 --cycle-ms 10 --no-diag --steady
+                                                    the running frame set at 10 ms: feasible
+  hil feasibility my.dbc --bitrate 250000 --json    any DBC with GenMsgCycleTime
+  hil feasibility case1 --no-diag --steady --deadline-fraction 0.8 --shortest
+                                                    the shortest cycle at 500 kbit/s
+"""
 
 
 class FeasibilityInputError(InputError, ValueError):
@@ -49,7 +53,7 @@ class FeasibilityInputError(InputError, ValueError):
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("feasibility", help="worst-case response times of the frames",
-                              description=__doc__,
+                              description=__doc__, epilog=EXAMPLES,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("case", metavar="CASE|FILE|DBC",
                    help=f"built-in case ({', '.join(builtin_names())}), a scenario TOML "
@@ -78,8 +82,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--errors", type=positive_float, default=None, metavar="MS",
                    help="error model: one error frame at the critical instant and one "
                         "every MS ms after it")
-    p.add_argument("--json", action="store_true",
-                   help="print the result as one JSON object instead of the table")
+    add_output_args(p)  # (-q: this command prints no notes or progress anyway)
     p.set_defaults(func=run)
 
 
