@@ -16,7 +16,7 @@ from ecu.c import binding
 from ecu.node import EcuNode
 from hil.harness.embedded import run_embedded
 from hil.results.rundir import metrics_for
-from hil.scenario import load_scenario
+from hil.scenario import load_scenario, load_text
 from hil.scenario.loader import fault_from_option
 
 SIGNALS = ("v", "x", "u", "u1", "u2", "u3", "phi_hat", "applied", "limited", "dl")
@@ -106,3 +106,30 @@ def test_from_run_info_alone_the_float32_parameters_move_the_trace(lib) -> None:
     dv = np.abs(python["v"] - c_run["v"]).max()
     assert 0 < dv < 10e-4  # moved, by a few 1e-4 m/s
     assert np.abs(python["x"] - c_run["x"]).max() < 1e-4
+
+
+def test_a_c_node_stopped_with_a_deadline_pending_does_not_hang_the_timed_bus(lib) -> None:
+    """STOPPED reaching a C node whose REALTIME computation is still pending (an
+    overloaded 500 kbit/s bus at 2 ms) used to leave its deadline set: the harness then
+    called it for ever. The run must end, as the all-Python one does."""
+    import threading
+
+    from hil.harness.timed import TimedBusOptions, run_timed
+
+    text = load_scenario("case1").text.replace("dt = 0.001 ", "dt = 0.002 ", 1)
+    scenario = load_text(text, "dt2.toml").with_end(0.02)
+    assert scenario.dt == 0.002
+
+    def factory(k, n, dt, controller, network, **kwargs):
+        if k == 6:
+            return binding.NetworkCNode(lib, k, n, dt, controller, network, **kwargs)
+        return EcuNode(k, n, dt, controller, network, **kwargs)
+
+    done: list = []
+    worker = threading.Thread(target=lambda: done.append(run_timed(
+        scenario, None, options=TimedBusOptions(bitrate=500_000), ecu_factory=factory)),
+        daemon=True)
+    worker.start()
+    worker.join(timeout=60)
+    assert not worker.is_alive(), "the timed run with a C node did not end"
+    assert done[0].cycles == 10

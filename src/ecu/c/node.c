@@ -263,6 +263,7 @@ static void fail(rb_node *node, const char *format, ...)
     va_end(args);
     node->node_state = NODE_FAULT;
     node->finished = true;
+    node->deadline = NEVER; /* a finished node waits for nothing */
     node->exit_code = 1;
     announce(node);
 }
@@ -404,11 +405,13 @@ static void on_control(rb_node *node, const uint8_t data[8], double now)
         announce(node);
     } else if (run_state == RUN_STOPPED) {
         node->finished = true;
+        node->deadline = NEVER; /* a pending computation is moot: nothing is sent now */
         node->exit_code = 0;
         snprintf(node->reason, sizeof(node->reason), "ECU%d: the plant stopped the run",
                  node->k);
     } else if (run_state == RUN_ABORTED) {
         node->finished = true;
+        node->deadline = NEVER;
         node->exit_code = 3;
         snprintf(node->reason, sizeof(node->reason), "ECU%d: the plant aborted the run",
                  node->k);
@@ -843,6 +846,7 @@ void rb_node_receive(rb_node *node, uint32_t id, const uint8_t *data, uint8_t le
 double rb_node_tick(rb_node *node, double now)
 {
     if (node->finished) {
+        node->deadline = NEVER;
         return NEVER;
     }
     bool waiting = node->node_state == NODE_BOOT || node->node_state == NODE_READY;
@@ -851,6 +855,7 @@ double rb_node_tick(rb_node *node, double now)
         snprintf(node->reason, sizeof(node->reason), "ECU%d: no frame from PLANT for %g s%s",
                  node->k, limit, waiting ? " (start-up)" : "");
         node->finished = true;
+        node->deadline = NEVER;
         node->exit_code = 1;
         return NEVER;
     }
