@@ -54,3 +54,27 @@ def test_c_ecu_node_writes_the_carriage_configuration(tmp_path) -> None:
     assert node.argv[1:4] == ["4", "--bus", "vcan0"]
     text = (tmp_path / "c-ecu4.conf").read_text()
     assert "carriage = 4" in text and "mass = 20000.0" in text and "diagnostics = false" in text
+
+
+def test_a_program_that_is_not_the_c_ecu_for_this_train_is_refused(tmp_path, capsys) -> None:
+    """Asked for its --version before any node starts: a directory, another program, or
+    the C ECU built for another n are exit 2, and the run directory is left alone."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("an earlier run's")
+    other = tmp_path / "other"
+    other.write_text("#!/bin/sh\necho 'some other tool 1.0'\n")
+    four = tmp_path / "four"
+    four.write_text("#!/bin/sh\necho 'railbrake-ecu protocol 2, 4 carriages, DBC sha256 x'\n")
+    for script in (other, four):
+        script.chmod(0o755)
+    for program, words in ((tmp_path, "no C ECU program at"),
+                           (other, "is not the C ECU program"),
+                           (four, "was built for 4 carriages, the scenario has 6")):
+        assert main(["run", "case1", "--end", "0.01", "--out", str(out), "--bus",
+                     "socketcan:vcan0", "--c-ecu", "3", "--c-ecu-program", str(program)]) == 2
+        assert words in capsys.readouterr().err
+    assert main(["run", "case1-metro-predictive", "--out", str(out), "--bus",
+                 "socketcan:vcan0", "--c-ecu", "3", "--c-ecu-program", str(four)]) == 2
+    assert "the C ECU implements the paper's law only" in capsys.readouterr().err
+    assert (out / "keep.txt").exists()

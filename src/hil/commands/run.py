@@ -162,14 +162,31 @@ def c_ecus_of(args: argparse.Namespace, n: int, socketcan: bool) -> tuple[int, .
     return tuple(sorted(wanted))
 
 
-def c_program_of(args: argparse.Namespace) -> Path:
-    """The C ECU program to run (a UsageError if it is not there)."""
+def c_program_of(args: argparse.Namespace, n: int) -> Path:
+    """The C ECU program to run, asked for its `--version` before any node starts: a
+    UsageError if it is not there, is not that program, or was built for another train."""
+    import re
+    import subprocess
+
     from ecu.c import program_path
 
     program = Path(args.c_ecu_program) if args.c_ecu_program else program_path()
-    if not os.access(program, os.X_OK):
+    if not program.is_file() or not os.access(program, os.X_OK):
         raise UsageError(f"--c-ecu: no C ECU program at {program}: build it with "
                          "`make -C src/ecu/c` or give --c-ecu-program")
+    try:
+        answer = subprocess.run([str(program), "--version"], capture_output=True, text=True,
+                                timeout=10, stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise UsageError(f"--c-ecu: {program} is not the C ECU program (`{program} "
+                         f"--version`: {exc})") from exc
+    built = re.search(r"railbrake-ecu protocol \d+, (\d+) carriages", answer.stdout)
+    if answer.returncode != 0 or built is None:
+        raise UsageError(f"--c-ecu: {program} is not the C ECU program (`--version` "
+                         f"answered {(answer.stdout or answer.stderr).strip()[:80]!r})")
+    if int(built.group(1)) != n:
+        raise UsageError(f"--c-ecu: {program} was built for {built.group(1)} carriages, the "
+                         f"scenario has {n}: build it for this train (src/ecu/c/README.md)")
     return program
 
 
@@ -250,7 +267,10 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--external-ecu {k}: {scenario.name} has carriages "
                              f"1..{scenario.n}")
     c_ecus = c_ecus_of(args, scenario.n, spec.interface == "socketcan")
-    c_program = c_program_of(args) if c_ecus else None
+    if c_ecus and scenario.law != "paper":  # before the run directory is cleared
+        raise UsageError(f"--c-ecu: {scenario.source}: controller.law is "
+                         f"{scenario.law!r}; the C ECU implements the paper's law only")
+    c_program = c_program_of(args, scenario.n) if c_ecus else None
     options = None
     if embedded:
         if args.external_ecu:
