@@ -19,6 +19,7 @@ import pytest
 from bus import layout
 from bus.codec import Codec
 from bus.dbcgen import generate_dbc
+from bus.errors import DbcError
 from hil.analysis.feasibility import assess, feasibility
 from hil.analysis.output import format_report
 from hil.analysis.pipeline import analyze, write_outputs
@@ -358,7 +359,16 @@ def test_dbc_file_option(tmp_path: Path) -> None:
     assert a.rebuilt.trace.length == 20
     wrong = tmp_path / "train3.dbc"
     wrong.write_text(generate_dbc(3, 10))
-    b = analyze(SyntheticRun().write(tmp_path / "d.log"), dbc=wrong)
+    # the plant said its train's length (PLANT_Control.Carriages): a DBC of another is
+    # refused by name, not decoded into a run that never was
+    with pytest.raises(DbcError, match=r"train3\.dbc: a DBC for 3 carriages, and the "
+                                       rf"capture's train has {N}"):
+        analyze(SyntheticRun().write(tmp_path / "d.log"), dbc=wrong)
+    # without PLANT_Control (a capture that starts mid-run) the length is a guess from
+    # the IDs: analysed with the DBC, and a note says so
+    lines = [line for line in SyntheticRun().build() if " 010#" not in line]
+    (tmp_path / "e.log").write_text("\n".join(lines) + "\n")
+    b = analyze(tmp_path / "e.log", dbc=wrong)
     assert any("3" in note for note in b.report.to_json()["robustness"]["notes"])
 
 

@@ -28,7 +28,7 @@ from cantools.database.can import Database
 from bus import layout
 from bus.codec import Codec
 from bus.dbcgen import carriages_of, generate_dbc, load_database
-from bus.errors import DecodeError
+from bus.errors import DbcError, DecodeError
 from bus.layout import DEFAULT_BITRATE, CommandStatus, Mode, NodeState, RunState
 from hil.analysis import busstats
 from hil.analysis.bulk import decode_frames_bulk
@@ -109,6 +109,13 @@ def _database(frames: CaptureFrames, dbc: str | Path | None, notes: list[str]
     if dbc is not None:
         db = load_database(path=dbc)  # a DbcError (exit code 2) names the file
         n = carriages_of(db)
+        if n_seen is not None and n_seen != n and how == "PLANT_Control.Carriages":
+            # the plant said how long its train is: a DBC of another length would decode
+            # the per-carriage frames and RunInfo pages into a run that never was
+            raise DbcError(f"--dbc {dbc}: a DBC for {n} carriages, and the capture's train "
+                           f"has {n_seen} (its PLANT_Control.Carriages): give the DBC for "
+                           f"{n_seen} (python -m bus.dbcgen --carriages {n_seen}) or leave "
+                           "--dbc out, and the analysis generates it")
         if n_seen is not None and n_seen != n:
             notes.append(f"the capture's train has {n_seen} carriages ({how}), the DBC "
                          f"{str(dbc)!r} {n}: analysed with the DBC")
