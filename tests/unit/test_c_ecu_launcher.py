@@ -15,8 +15,9 @@ from hil.scenario import load_scenario
 
 
 @pytest.mark.parametrize(("args", "words"), [
-    (["--c-ecu", "3"], "needs a SocketCAN bus"),
-    (["--c-ecu", "3", "--bus", "virtual"], "needs a SocketCAN bus"),
+    (["--c-ecu", "3", "--bus", "udp_multicast:239.74.163.2"], "needs a SocketCAN bus"),
+    (["--c-ecu", "3", "--auth"], "the C ECU (--c-ecu) has no SecOC"),
+    (["--c-ecu", "3", "--fault", "crash:ECU3,start=0.005"], "ECU3 is the C ECU"),
     (["--c-ecu", "9", "--bus", "socketcan:vcan0"], "expected all or a carriage in 1..6"),
     (["--c-ecu", "three", "--bus", "socketcan:vcan0"], "expected all or a carriage"),
     (["--c-ecu", "3", "--external-ecu", "3", "--bus", "socketcan:vcan0"],
@@ -78,3 +79,26 @@ def test_a_program_that_is_not_the_c_ecu_for_this_train_is_refused(tmp_path, cap
                  "socketcan:vcan0", "--c-ecu", "3", "--c-ecu-program", str(four)]) == 2
     assert "the C ECU implements the paper's law only" in capsys.readouterr().err
     assert (out / "keep.txt").exists()
+
+
+@pytest.mark.parametrize("bus", [[], ["--bus", "simcan,bitrate=500000"],
+                                 ["--bus", "virtual"]], ids=["default", "500k", "virtual"])
+def test_c_ecus_on_the_embedded_buses_give_the_python_trace(bus, tmp_path) -> None:
+    """`hil run --c-ecu` without CAN: the C library's node in this process for carriages
+    3 and 6, the same trace.csv as the all-Python run, byte for byte (a frame fault on
+    the C node's own frames included: they go through the injector like any node's)."""
+    from ecu import c as c_ecu
+
+    build = c_ecu.build(tmp_path / "build")  # make -C src/ecu/c BUILD=...
+    common = ["run", "case2", "--end", "0.2", "--no-figures", "-q", *bus,
+              "--fault", "drop:ECU_State_3,start=0.1,duration=0.01"]
+    assert main([*common, "--out", str(tmp_path / "py")]) == 0
+    assert main([*common, "--out", str(tmp_path / "c"), "--c-ecu", "3", "6",
+                 "--c-ecu-program", str(c_ecu.program_path(build))]) == 0
+    assert (tmp_path / "c" / "trace.csv").read_bytes() == \
+        (tmp_path / "py" / "trace.csv").read_bytes()
+    import json
+
+    ecus = json.loads((tmp_path / "c" / "metrics.json").read_text())["extra"]["ecus"]
+    # the C node counts what the Python one does, less the Python-only watchdog counters
+    assert [k for k, v in ecus.items() if "sensor_timeouts" not in v] == ["ECU3", "ECU6"]

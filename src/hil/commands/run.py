@@ -102,10 +102,13 @@ def add_subparser(subparsers) -> None:
     add_auth_args(p)
     p.add_argument("--c-ecu", action="extend", nargs="+", default=[], metavar="K|all",
                    help="run the C reference ECU for carriage K (one or more, or all) "
-                        "instead of the Python one; SocketCAN only")
+                        "instead of the Python one: on SocketCAN the program "
+                        "(railbrake-ecu), on the embedded buses its library in this "
+                        "process (librailbrake_ecu.so; both from `make -C src/ecu/c`)")
     p.add_argument("--c-ecu-program", metavar="PATH",
                    help="the C ECU program (default $RAILBRAKE_C_ECU, else "
-                        "src/ecu/c/build/railbrake-ecu from `make -C src/ecu/c`)")
+                        "src/ecu/c/build/railbrake-ecu from `make -C src/ecu/c`); the "
+                        "embedded buses load the librailbrake_ecu.so beside it")
     add_output_args(p)
     p.set_defaults(func=run)
 
@@ -146,7 +149,8 @@ def faults_from_args(args: argparse.Namespace, scenario: Scenario) -> Scenario:
 
 
 def c_ecus_of(args: argparse.Namespace, n: int, socketcan: bool) -> tuple[int, ...]:
-    """The carriages of --c-ecu (a UsageError for a bad one, or without SocketCAN)."""
+    """The carriages of --c-ecu (a UsageError for a bad one, or on a bus that is neither
+    SocketCAN nor in this process)."""
     wanted: set[int] = set()
     for item in args.c_ecu:
         if item == "all":
@@ -156,7 +160,9 @@ def c_ecus_of(args: argparse.Namespace, n: int, socketcan: bool) -> tuple[int, .
         else:
             raise UsageError(f"--c-ecu {item}: expected all or a carriage in 1..{n}")
     if wanted and not socketcan:
-        raise UsageError("--c-ecu needs a SocketCAN bus (e.g. --bus socketcan:vcan0)")
+        raise UsageError("--c-ecu needs a SocketCAN bus (e.g. --bus socketcan:vcan0) or an "
+                         "embedded one (the default, simcan or virtual): the C program "
+                         "speaks SocketCAN only")
     if wanted & set(args.external_ecu):
         raise UsageError("a carriage cannot be both --c-ecu and --external-ecu")
     return tuple(sorted(wanted))
@@ -266,11 +272,12 @@ def run(args: argparse.Namespace) -> int:
         if not 1 <= k <= scenario.n:
             raise UsageError(f"--external-ecu {k}: {scenario.name} has carriages "
                              f"1..{scenario.n}")
-    c_ecus = c_ecus_of(args, scenario.n, spec.interface == "socketcan")
+    c_ecus = c_ecus_of(args, scenario.n, spec.interface == "socketcan" or embedded)
     if c_ecus and scenario.law != "paper":  # before the run directory is cleared
         raise UsageError(f"--c-ecu: {scenario.source}: controller.law is "
                          f"{scenario.law!r}; the C ECU implements the paper's law only")
-    c_program = c_program_of(args, scenario.n) if c_ecus else None
+    c_program = c_program_of(args, scenario.n) if c_ecus and not embedded else None
+    c_library = c_library_of(scenario, c_ecus, args) if c_ecus and embedded else None
     options = None
     if embedded:
         if args.external_ecu:
@@ -308,7 +315,8 @@ def run(args: argparse.Namespace) -> int:
     clear_run_dir(out)
     if embedded:
         return _run_embedded(scenario, out, mode, args, bus, timed=options,
-                             keys=keys if timed else None)
+                             keys=keys if timed else None,
+                             ecu_factory=c_factory(c_library, c_ecus) if c_ecus else None)
     from bus.factory import open_bus
     from hil.harness.processes import launch  # forks; only needed here
 
@@ -357,8 +365,50 @@ def _results_table(out: Path) -> str:
         "bus_stats.json"
 
 
+def c_library_of(scenario: Scenario, c_ecus: tuple[int, ...], args: argparse.Namespace):
+    """The C ECU's library for the embedded buses (ecu.c.binding): a UsageError if it is
+    not built, or the run asks what the C node does not do (authentication, faults it
+    would have to carry out itself)."""
+    from ecu.c import CEcuError, binding
+    from hil.scenario.faults import NODE_KINDS
+
+    if args.auth or args.keys:
+        raise UsageError("--auth: the C ECU (--c-ecu) has no SecOC: leave it out, or run "
+                         "without --auth")
+    for spec in scenario.faults:  # (its frames go through the injector like any node's)
+        if spec.kind in NODE_KINDS and int(spec.target[3:]) in c_ecus:
+            raise UsageError(f"fault {spec.label()}: {spec.target} is the C ECU (--c-ecu), "
+                             "which cannot be crashed, hung or restarted from here: put the "
+                             "fault on a Python carriage")
+    from ecu.c import program_path
+
+    program = Path(args.c_ecu_program) if args.c_ecu_program else program_path()
+    try:  # the library the build puts beside the program
+        return binding.load(program.parent)
+    except CEcuError as exc:
+        raise UsageError(f"--c-ecu: {exc}") from exc
+    except OSError as exc:  # not a library ctypes can load
+        raise UsageError(f"--c-ecu: cannot load the C ECU library beside {program}: "
+                         f"{exc}") from exc
+
+
+def c_factory(lib, c_ecus: tuple[int, ...]):
+    """The embedded harness' ECU factory: the C node (its library's object code, the
+    program's) for the carriages of --c-ecu, the Python node for the rest."""
+    from ecu.c.binding import NetworkCNode
+    from ecu.node import EcuNode
+
+    def make(k, n, dt, controller, network, **options):
+        if k in c_ecus:
+            return NetworkCNode(lib, k, n, dt, controller, network, **options)
+        return EcuNode(k, n, dt, controller, network, **options)
+
+    return make
+
+
 def _run_embedded(scenario, out: Path, mode: Mode, args: argparse.Namespace, bus: ChosenBus,
-                  timed: TimedBusOptions | None = None, keys: KeyRing | None = None) -> int:
+                  timed: TimedBusOptions | None = None, keys: KeyRing | None = None,
+                  ecu_factory=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     channel = None if bus.spec.channel is None else str(bus.spec.channel)
     bus_label = f"simcan {timed.label}" if timed is not None else "virtual"
@@ -370,12 +420,14 @@ def _run_embedded(scenario, out: Path, mode: Mode, args: argparse.Namespace, bus
         if timed is not None:
             run = run_timed(scenario, out / args.capture, options=timed, channel=channel,
                             startup_timeout=args.startup_timeout, progress=bar,
-                            diagnostics=not args.no_diag, auth=keys or False)
+                            diagnostics=not args.no_diag, auth=keys or False,
+                            **({"ecu_factory": ecu_factory} if ecu_factory else {}))
         else:
             run = run_embedded(scenario, out / args.capture, mode=mode, channel=channel,
                                command_timeout=5.0 if args.timeout is None else args.timeout,
                                startup_timeout=args.startup_timeout, progress=bar,
-                               diagnostics=not args.no_diag)
+                               diagnostics=not args.no_diag,
+                               **({"ecu_factory": ecu_factory} if ecu_factory else {}))
     except RunFailed as exc:
         run, failure = exc.run, exc
     error = None if failure is None else str(failure)
