@@ -179,3 +179,46 @@ def test_analyze_json_holds_the_analysis_and_the_feasibility(two_captures: Path,
     assert data["analysis"]["feasibility"]["carriages"] == 6
     assert data["metrics"]["harness"] == "capture"
     assert data["scenario"] == "case2-run"
+
+
+def _popen_hil(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "hil", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_node_processes_report_aborts_interrupts_and_their_faults(tmp_path: Path) -> None:
+    """Over a joinable bus: an ECU whose plant aborts exits 3 (not 0, which is STOPPED);
+    `hil plant` stopped by SIGTERM exits 130, saying why on stderr, with its files; and a
+    process run has its faults section without any fault injected."""
+    import signal
+    import time
+
+    spec = _udp_spec()
+    ecu = _popen_hil("ecu", "1", "case1", "--bus", spec, "--startup-timeout", "60")
+    time.sleep(1.0)  # it listens before the plant starts
+    res = hil("plant", "case1", "--bus", spec, "--startup-timeout", "2", "--out",
+              str(tmp_path / "aborted"), "--no-figures")
+    if "cannot open bus" in res.stderr:
+        ecu.kill()
+        pytest.skip(f"udp_multicast is not available here: {res.stderr.strip()}")
+    assert res.returncode == 1 and "hil plant: error: start-up: no READY" in res.stderr
+    _, ecu_err = ecu.communicate(timeout=60)
+    assert ecu.returncode == 3, ecu_err  # ECU2..6 never came: the plant aborted
+    assert "the plant aborted the run" in ecu_err
+
+    plant = _popen_hil("plant", "case1", "--bus", _udp_spec(), "--startup-timeout", "60",
+                       "--out", str(tmp_path / "term"), "--no-figures")
+    time.sleep(2.0)
+    plant.send_signal(signal.SIGTERM)
+    _, err = plant.communicate(timeout=60)
+    assert plant.returncode == 130, err
+    assert "SIGTERM" in err
+    stats = json.loads((tmp_path / "term" / "bus_stats.json").read_text())
+    assert "SIGTERM" in stats["error"]
+
+    out = tmp_path / "run"
+    res = hil("run", "case2", "--bus", _udp_spec(), "--end", "0.1", "--no-figures", "--out",
+              str(out))
+    assert res.returncode == 0, res.stderr
+    faults = json.loads((out / "metrics.json").read_text())["extra"]["faults"]
+    assert faults is not None and faults["injected"] == [] and faults["safe"] is True

@@ -6,6 +6,7 @@ the full-length figures are in docs/paper-notes.md, measured once."""
 from __future__ import annotations
 
 import json
+import random
 import re
 import subprocess
 import sys
@@ -53,7 +54,9 @@ def forced(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Pat
         "simcan 500 kbit/s": ["run", "case1-metro", "--bus", "simcan,bitrate=500000",
                               "--no-diag"],
         "virtual": ["run", "case1-metro", "--bus", "virtual"],
-        "processes": ["run", "case1-metro", "--bus", "udp_multicast"],
+        # a port of its own: every group on one port hears the others (README)
+        "processes": ["run", "case1-metro", "--bus",
+                      f"udp_multicast:239.74.163.2,port={random.randint(20000, 60000)}"],
     }
     out = {}
     for name, args in runs.items():

@@ -8,6 +8,7 @@ CAN_CHANNEL, ~/.canrc). python-can's in-process virtual bus is refused.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from bus.factory import open_bus
@@ -92,4 +93,6 @@ def run(args: argparse.Namespace) -> int:
                         else "no cycle completed: no metrics") + "\n" + format_bus_table(report),
          lambda: result_json(out, str(bus.spec), bus.source, code, metrics, report))
     note(args, written(out))
+    if report.error:  # on stderr too, as every command's error (the table has it on stdout)
+        print(f"hil plant: error: {report.error}", file=sys.stderr)
     return code

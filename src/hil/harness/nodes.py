@@ -88,6 +88,7 @@ def plant_process(
     injector: FaultInjector | None = None
     attacker: can.BusABC | None = None
     error = None
+    interrupted = False
     t0 = time.perf_counter()
     try:
         bus = open_bus(bus_spec, fd=keys is not None, can_filters=filters_for(ecu_ids(n)))
@@ -114,6 +115,7 @@ def plant_process(
         plant.finish(pump, drain=0.5 if expect_diag else 0.0)
     except (Exception, KeyboardInterrupt) as exc:  # keep the capture and the trace so far
         error = describe(exc)
+        interrupted = isinstance(exc, (KeyboardInterrupt, RunInterrupted))
         if plant is not None:
             plant.abort()
     finally:
@@ -125,15 +127,16 @@ def plant_process(
         if attacker is not None:
             attacker.shutdown()
     timing = plant.timing if plant is not None else TimingStats()
-    faults = (fault_report(plant, (), injector)
-              if plant is not None and scenario.faults else None)
+    # every run's result has its faults section, injected or not: an ECU that crashed or
+    # was killed shows as the plant's fallbacks and lockstep timeouts
+    faults = fault_report(plant, (), injector) if plant is not None else None
     report = bus_run_report(stats=stats, timing=timing, n=n, cycles=trace.length, dt=dt,
                             bitrate=bitrate, codec=codec, network=network,
                             wall=wall, mode=mode, harness="processes", error=error,
                             faults=faults)
     metrics = write_bus_run_dir(out, scenario, trace, report, figures=figures,
                                 figure_progress=figure_progress)
-    return (0 if error is None else 1), metrics, report
+    return (0 if error is None else 130 if interrupted else 1), metrics, report
 
 
 def ecu_process(
@@ -203,7 +206,8 @@ def ecu_process(
     except EcuFault as exc:
         print(f"hil ecu {k}: {exc}", file=sys.stderr)
         return ECU_EXIT_PLANT_ABORTED if node.aborted_by_plant else 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        print(f"hil ecu {k}: {describe(exc)}", file=sys.stderr)
         return 130
     finally:
         network.close()
@@ -212,6 +216,9 @@ def ecu_process(
                 write_json(report, ecu_report(node, injector))
             except OSError as exc:
                 print(f"hil ecu {k}: could not write {report}: {exc}", file=sys.stderr)
+    if node.aborted_by_plant:  # an ABORTED run state ends the loop like STOPPED does
+        print(f"hil ecu {k}: the plant aborted the run", file=sys.stderr)
+        return ECU_EXIT_PLANT_ABORTED
     return 0
 
 

@@ -11,6 +11,7 @@ same. Children also get SIGTERM should the launcher itself die (PR_SET_PDEATHSIG
 from __future__ import annotations
 
 import ctypes
+import json
 import multiprocessing as mp
 import multiprocessing.connection
 import os
@@ -25,6 +26,7 @@ from bus.factory import BusSpec
 from bus.layout import Mode
 from bus.secoc import KeyRing
 from hil.faults.inject import merge_summaries
+from hil.harness.errors import describe
 from hil.harness.nodes import (
     ECU_EXIT_PLANT_ABORTED,
     ecu_process,
@@ -143,13 +145,15 @@ def launch(
         p.start()
     write_json(out / "pids.json", {name: p.pid for name, p in procs.items()})
     if external:
-        print("waiting for external " + ", ".join(f"ECU{k}" for k in external)
-              + f": start it with `hil ecu K {scenario.source} --bus {bus}`", file=sys.stderr)
+        case = scenario.source if Path(scenario.source).is_file() else scenario.name
+        print("waiting for external " + ", ".join(f"ECU{k}" for k in external) + ": start "
+              + " and ".join(f"`hil ecu {k} {case} --bus {bus}`" for k in external)
+              + " (or your own ECU)", file=sys.stderr)
     status, reason = "ok", "run completed"
     try:
-        status, reason = _supervise(procs)
-    except KeyboardInterrupt:
-        status, reason = "interrupted", "interrupted (Ctrl-C): capture and trace so far kept"
+        status, reason = _supervise(procs, out)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (the hil command's handler)
+        status, reason = "interrupted", f"{describe(exc)}: capture and trace so far kept"
         _stop(procs, first=["PLANT"])
     result = LaunchResult(status, reason, [
         ChildReport(name, p.pid, p.exitcode, _describe(p.exitcode)) for name, p in procs.items()
@@ -210,7 +214,17 @@ def _with_ecus(stats: dict[str, Any], reports: list[dict[str, Any]]) -> dict[str
     return stats
 
 
-def _supervise(procs: dict[str, mp.process.BaseProcess | ProgramNode]) -> tuple[str, str]:
+def _plant_error(out: Path) -> str:
+    """The plant's own reason for failing, from the bus_stats.json it always writes."""
+    try:
+        error = json.loads((out / "bus_stats.json").read_text(encoding="utf-8")).get("error")
+    except (OSError, ValueError):
+        return "its reason is lost: no readable bus_stats.json"
+    return f"{error}" if error else "no error recorded"
+
+
+def _supervise(procs: dict[str, mp.process.BaseProcess | ProgramNode],
+               out: Path) -> tuple[str, str]:
     plant = procs["PLANT"]
     ecus = {name: p for name, p in procs.items() if name != "PLANT"}
     while True:
@@ -226,7 +240,7 @@ def _supervise(procs: dict[str, mp.process.BaseProcess | ProgramNode]) -> tuple[
         if plant.exitcode is not None:
             if plant.exitcode != 0:
                 _stop(procs)
-                return "failed", f"PLANT {_describe(plant.exitcode)} (see metrics.json: error)"
+                return "failed", f"PLANT {_describe(plant.exitcode)}: {_plant_error(out)}"
             deadline = time.monotonic() + ECU_EXIT_GRACE
             for p in ecus.values():
                 p.join(max(deadline - time.monotonic(), 0.0))
