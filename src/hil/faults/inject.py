@@ -480,13 +480,7 @@ class FaultInjector:
             payload = message.encode_payload(values) | (counter << COUNTER_SHIFT)
         except ValueError:
             return  # the forged value does not fit the signal
-        payload |= crc_of_payload(data_id_state(message.data_id), payload)
-        data = payload.to_bytes(8, "little")
-        if self.secured and len(last) == SECURED_LENGTH:
-            # no key: the next freshness value, and an authenticator it can only guess
-            low = int.from_bytes(last[8:8 + FRESHNESS_BYTES], "little") + 1
-            data += (low % (1 << (8 * FRESHNESS_BYTES))).to_bytes(FRESHNESS_BYTES, "little")
-            data += bytes(a.rng.getrandbits(8) for _ in range(MAC_BYTES))
+        data = self._protected(a, message.data_id, payload, last)
         a.affected += 1
         self._send_attacker(a.frame_id, data)
         self._note(a, f"{message.name} with {signal} = {value:g}, counter {counter}")
@@ -501,17 +495,18 @@ class FaultInjector:
         a.state["carry"] = due - count
         t0 = self.clock()
         valid = a.spec.option("valid")
+        sent = 0
         for i in range(count):
             data = (self._valid_babble(a) if valid
                     else bytes(a.rng.getrandbits(8) for _ in range(8)))
             if data is None:
-                a.affected -= 1
                 continue  # nothing of the ID sniffed yet: no values to start from
             at = t0 + i * self.dt / max(count, 1)
             self._send_attacker(a.frame_id, data,
                                 at=at if self._medium is not None else None)
-        a.affected += count
-        if count and a.affected == count:
+            sent += 1
+        a.affected += sent
+        if sent and a.affected == sent:
             self._note(a, f"babbling {a.spec.target} at {rate:g} frames/s")
 
     def _valid_babble(self, a: _Active) -> bytes | None:
@@ -528,7 +523,13 @@ class FaultInjector:
         counter = (a.state.get("counter", (x >> COUNTER_SHIFT) & 0xF) + 1) % COUNTER_MODULO
         a.state["counter"] = counter
         payload = (x & ~(0xFF | (0xF << COUNTER_SHIFT))) | (counter << COUNTER_SHIFT)
-        payload |= crc_of_payload(data_id_state(message.data_id), payload)
+        return self._protected(a, message.data_id, payload, last)
+
+    def _protected(self, a: _Active, data_id: int, payload: int, last: bytes) -> bytes:
+        """A forged payload (CRC byte 0) as the attacker sends it: with the right E2E CRC,
+        and on an authenticated bus the freshness after the sniffed frame's and an
+        authenticator it can only guess (it has no key)."""
+        payload |= crc_of_payload(data_id_state(data_id), payload)
         data = payload.to_bytes(8, "little")
         if self.secured and len(last) == SECURED_LENGTH:
             low = int.from_bytes(last[8:8 + FRESHNESS_BYTES], "little") + 1
