@@ -57,6 +57,14 @@ def _exact(value: Any, what: str, *, positive: bool = True) -> Fraction:
     return exact
 
 
+def arbitration_order(frame_id: int, extended: bool) -> tuple[int, int, int]:
+    """Sort key of CAN arbitration: base ID, then a standard frame beats an extended one
+    with the same base ID (SRR and IDE are recessive), then the ID extension."""
+    if extended:
+        return frame_id >> 18, 1, frame_id & 0x3FFFF
+    return frame_id, 0, 0
+
+
 @dataclass(frozen=True)
 class Message:
     """One periodic (or sporadic, period = least inter-arrival) CAN message."""
@@ -89,9 +97,7 @@ class Message:
 
     def priority(self) -> tuple[int, int, int]:
         """Arbitration order: base ID, then a standard frame beats an extended one (SRR)."""
-        if self.extended:
-            return self.frame_id >> 18, 1, self.frame_id & 0x3FFFF
-        return self.frame_id, 0, 0
+        return arbitration_order(self.frame_id, self.extended)
 
 
 @dataclass(frozen=True)
@@ -124,9 +130,7 @@ class Aperiodic:
 
     def priority(self) -> tuple[int, int, int]:
         """As `Message.priority`."""
-        if self.extended:
-            return self.frame_id >> 18, 1, self.frame_id & 0x3FFFF
-        return self.frame_id, 0, 0
+        return arbitration_order(self.frame_id, self.extended)
 
 
 @dataclass(frozen=True)
