@@ -15,12 +15,14 @@ import argparse
 import dataclasses
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from bus.capture import SUPPORTED_SUFFIXES
 from bus.factory import DEFAULT_SPEC, TIMED_SPEC, BusSpec, ChosenBus
 from bus.layout import DEFAULT_BITRATE, Mode
 from bus.secoc import KeyRing
+from ecu.node import EcuNode
 from hil.commands.common import (
     UsageError,
     add_bus_choice,
@@ -168,15 +170,20 @@ def c_ecus_of(args: argparse.Namespace, n: int, socketcan: bool) -> tuple[int, .
     return tuple(sorted(wanted))
 
 
+def _c_program_path(args: argparse.Namespace) -> Path:
+    """--c-ecu-program, else $RAILBRAKE_C_ECU, else the build's (`ecu.c.program_path`)."""
+    from ecu.c import program_path
+
+    return Path(args.c_ecu_program) if args.c_ecu_program else program_path()
+
+
 def c_program_of(args: argparse.Namespace, n: int) -> Path:
     """The C ECU program to run, asked for its `--version` before any node starts: a
     UsageError if it is not there, is not that program, or was built for another train."""
     import re
     import subprocess
 
-    from ecu.c import program_path
-
-    program = Path(args.c_ecu_program) if args.c_ecu_program else program_path()
+    program = _c_program_path(args)
     if not program.is_file() or not os.access(program, os.X_OK):
         raise UsageError(f"--c-ecu: no C ECU program at {program}: build it with "
                          "`make -C src/ecu/c` or give --c-ecu-program")
@@ -316,7 +323,7 @@ def run(args: argparse.Namespace) -> int:
     if embedded:
         return _run_embedded(scenario, out, mode, args, bus, timed=options,
                              keys=keys if timed else None,
-                             ecu_factory=c_factory(c_library, c_ecus) if c_ecus else None)
+                             ecu_factory=c_factory(c_library, c_ecus) if c_ecus else EcuNode)
     from bus.factory import open_bus
     from hil.harness.processes import launch  # forks; only needed here
 
@@ -380,9 +387,7 @@ def c_library_of(scenario: Scenario, c_ecus: tuple[int, ...], args: argparse.Nam
             raise UsageError(f"fault {spec.label()}: {spec.target} is the C ECU (--c-ecu), "
                              "which cannot be crashed, hung or restarted from here: put the "
                              "fault on a Python carriage")
-    from ecu.c import program_path
-
-    program = Path(args.c_ecu_program) if args.c_ecu_program else program_path()
+    program = _c_program_path(args)
     try:  # the library the build puts beside the program
         return binding.load(program.parent)
     except CEcuError as exc:
@@ -396,7 +401,6 @@ def c_factory(lib, c_ecus: tuple[int, ...]):
     """The embedded harness' ECU factory: the C node (its library's object code, the
     program's) for the carriages of --c-ecu, the Python node for the rest."""
     from ecu.c.binding import NetworkCNode
-    from ecu.node import EcuNode
 
     def make(k, n, dt, controller, network, **options):
         if k in c_ecus:
@@ -408,7 +412,7 @@ def c_factory(lib, c_ecus: tuple[int, ...]):
 
 def _run_embedded(scenario, out: Path, mode: Mode, args: argparse.Namespace, bus: ChosenBus,
                   timed: TimedBusOptions | None = None, keys: KeyRing | None = None,
-                  ecu_factory=None) -> int:
+                  ecu_factory: Callable[..., EcuNode] = EcuNode) -> int:
     out.mkdir(parents=True, exist_ok=True)
     channel = None if bus.spec.channel is None else str(bus.spec.channel)
     bus_label = f"simcan {timed.label}" if timed is not None else "virtual"
@@ -421,13 +425,12 @@ def _run_embedded(scenario, out: Path, mode: Mode, args: argparse.Namespace, bus
             run = run_timed(scenario, out / args.capture, options=timed, channel=channel,
                             startup_timeout=args.startup_timeout, progress=bar,
                             diagnostics=not args.no_diag, auth=keys or False,
-                            **({"ecu_factory": ecu_factory} if ecu_factory else {}))
+                            ecu_factory=ecu_factory)
         else:
             run = run_embedded(scenario, out / args.capture, mode=mode, channel=channel,
                                command_timeout=5.0 if args.timeout is None else args.timeout,
                                startup_timeout=args.startup_timeout, progress=bar,
-                               diagnostics=not args.no_diag,
-                               **({"ecu_factory": ecu_factory} if ecu_factory else {}))
+                               diagnostics=not args.no_diag, ecu_factory=ecu_factory)
     except RunFailed as exc:
         run, failure = exc.run, exc
     error = None if failure is None else str(failure)
