@@ -47,7 +47,7 @@ from hil.analysis.report import (
 )
 from hil.analysis.result import Analysis
 from hil.results.jsonio import field_key, null_paths, write_json
-from hil.results.metrics import Metrics, compute_metrics
+from hil.results.metrics import Metrics, compute_metrics, window_rows
 from hil.results.trace import Trace
 
 HARNESS = "capture"
@@ -288,8 +288,7 @@ def _gaps(metrics: Metrics, trace: Trace) -> dict[str, str]:
         return {}
     where = []
     for w in metrics.windows:
-        count = int(np.count_nonzero(missing & (tr.t >= w.start - 1e-12)
-                                     & (tr.t < w.end - 1e-12)))
+        count = int(np.count_nonzero(missing & window_rows(tr.t, w.start, w.end)))
         if count:
             where.append(f"{count} in '{w.label}'")
     why = ("from the samples present: cycles without a speed sample (lost or damaged "

@@ -52,6 +52,18 @@ def _settle_index(ok: np.ndarray, hold: int = 1) -> int | None:
     return first if ok.size - first >= hold else None
 
 
+def within_band(err: np.ndarray, band_kmh: float) -> np.ndarray:
+    """Per row: every carriage's |v - v*| (m/s, `err`) below `band_kmh`. A missing sample
+    (NaN: a lost frame in a capture) neither breaks nor confirms the band."""
+    with np.errstate(invalid="ignore"):
+        return np.all((np.abs(err) < band_kmh * MS_PER_KMH) | ~np.isfinite(err), axis=1)
+
+
+def window_rows(t: np.ndarray, start: float, end: float) -> np.ndarray:
+    """Which rows (times `t`) a window [start, end) holds."""
+    return (t >= start - 1e-12) & (t < end - 1e-12)
+
+
 NO_RECOVERY = "no adhesion recovery in the run: nothing to measure after it"
 RUN_ENDS_FIRST = f"the run ends within {RECOVERY_GRACE_S:g} s of the adhesion recovery"
 NOT_FINITE = ("not a finite number: the trace lacks samples this needs (NaN in trace.csv); "
@@ -164,16 +176,13 @@ def compute_metrics(trace: Trace, *, scenario: str, harness: str, dt: float,
     t = tr.t
     duration = float(t[-1] + dt) if len(t) else 0.0
     err = tr.v - tr.v_ref[:, None]
-    # a missing sample (a lost frame in a capture: NaN) neither breaks nor confirms the
-    # band: the settle time is that of the samples present (the analysis lists it)
+    # the settle time is that of the samples present (the analysis lists where some lack)
     known = np.isfinite(err)
-    with np.errstate(invalid="ignore"):
-        ok = np.all((np.abs(err) < TRACKING_BAND_KMH * MS_PER_KMH) | ~known, axis=1)
+    ok = within_band(err, TRACKING_BAND_KMH)
     windows = []
     hold = max(round(HOLD_S / dt), 1)
     for label, t0, t1 in _window_edges(duration, events):
-        sel = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
-        idx = np.flatnonzero(sel)
+        idx = np.flatnonzero(window_rows(t, t0, t1))
         if idx.size == 0:
             continue
         s = _settle_index(ok[idx], hold) if known[idx].any() else None
@@ -248,9 +257,7 @@ def _after_recovery(t: np.ndarray, err: np.ndarray, events: Sequence[tuple[float
         return None, None, None
     r0 = max(recovered)
     sel = t >= r0 - 1e-9
-    with np.errstate(invalid="ignore"):
-        ok = np.all((np.abs(err[sel]) < RECOVERY_BAND_KMH * MS_PER_KMH)
-                    | ~np.isfinite(err[sel]), axis=1)
+    ok = within_band(err[sel], RECOVERY_BAND_KMH)
     back = _settle_index(ok) if np.isfinite(err[sel]).any() else None
     reconvergence = None if back is None else max(round(float(t[sel][back] - r0), 9), 0.0)
     late = err[t >= r0 + RECOVERY_GRACE_S - 1e-9]
