@@ -36,7 +36,6 @@ The tree (each branch lives with its layer)::
      +-- RunError (RuntimeError)            hil.harness.errors: a run stopped
      |    +-- RunawayError                  a run diverged (non-finite, runaway)
      |    +-- RunFailed                     ... and `run` holds what it recorded
-     |    +-- RunInterrupted                Ctrl-C or SIGTERM (exit code 130)
      +-- AnalysisError                      hil.analysis.result: a capture cannot be analysed
           +-- CaptureReadError (ValueError) missing, unreadable, empty, not CAN
 

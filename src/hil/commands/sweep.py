@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 from pathlib import Path
 
@@ -42,11 +41,6 @@ def add_subparser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _interrupt(signum, frame) -> None:
-    del signum, frame
-    raise KeyboardInterrupt
-
-
 def run(args: argparse.Namespace) -> int:
     if args.list:
         from hil.sweep.points import plan
@@ -66,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                          "are its own")
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
-    signal.signal(signal.SIGTERM, _interrupt)  # stop like Ctrl-C: the log is kept, resumable
+    # SIGTERM stops it like Ctrl-C (hil.cli's handler): the log is kept, resumable
     try:
         result = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler,
                            restart=args.restart, figures=not args.no_figures,

@@ -20,12 +20,6 @@ class RunError(RailbrakeError, RuntimeError):
     """A run stopped before its end."""
 
 
-class RunInterrupted(RunError):
-    """Ctrl-C or SIGTERM stopped the run; the capture and the trace so far are kept."""
-
-    exit_code = 130
-
-
 def raise_terminated(signum: int, frame: object) -> None:
     """The SIGTERM handler `hil` installs while a command runs: the run stops as on
     Ctrl-C (a KeyboardInterrupt that carries the signal's name), keeps its capture and
@@ -56,7 +50,7 @@ class RunFailed(RunError):
         super().__init__(describe(cause))
         self.cause = cause
         self.run = run
-        self.exit_code = 130 if isinstance(cause, (RunInterrupted, KeyboardInterrupt)) else 1
+        self.exit_code = 130 if isinstance(cause, KeyboardInterrupt) else 1  # and SIGTERM
 
 
 def describe(cause: BaseException) -> str:

@@ -30,7 +30,7 @@ from ecu.driver import serve_async, serve_blocking
 from ecu.errors import EcuFault
 from ecu.node import EcuNode
 from hil.faults.inject import FaultInjector, FaultSetupError
-from hil.harness.errors import RunInterrupted, describe
+from hil.harness.errors import describe, raise_terminated
 from hil.harness.lifecycle import fault_report, plant_for
 from hil.results.busreport import BusRunReport, bus_run_report, write_bus_run_dir
 from hil.results.jsonio import write_json
@@ -40,11 +40,6 @@ from hil.scenario import Scenario
 from plant.node import TimingStats
 
 ECU_EXIT_PLANT_ABORTED = 3  # an ECU that stops because the plant aborted is not a cause
-
-
-def _raise_terminated(signum: int, frame: object) -> None:
-    """SIGTERM reached the plant: stop, keep the capture, write what was recorded."""
-    raise RunInterrupted(f"stopped by {signal.Signals(signum).name}")
 
 
 def ecu_ids(n: int) -> list[int]:
@@ -82,7 +77,7 @@ def plant_process(
     capture = open_capture(out / capture_name)  # the caller cleared `out` (clear_run_dir)
     stats = BusStatistics(capture)
     trace = Trace.allocate(n, scenario.steps, scenario.params.masses)
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    previous = signal.signal(signal.SIGTERM, raise_terminated)  # as every hil command
     network = None
     plant = None
     injector: FaultInjector | None = None
@@ -115,7 +110,7 @@ def plant_process(
         plant.finish(pump, drain=0.5 if expect_diag else 0.0)
     except (Exception, KeyboardInterrupt) as exc:  # keep the capture and the trace so far
         error = describe(exc)
-        interrupted = isinstance(exc, (KeyboardInterrupt, RunInterrupted))
+        interrupted = isinstance(exc, KeyboardInterrupt)  # Ctrl-C, or SIGTERM
         if plant is not None:
             plant.abort()
     finally:
